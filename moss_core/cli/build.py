@@ -1,0 +1,9 @@
+"""`moss build` and `moss list`."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    pass

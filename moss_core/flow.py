@@ -1,0 +1,64 @@
+"""Flow matching in the two time conventions the reference experts use.
+
+GR00T N1.5 ("clean_at_one"):  x_tau = tau * x + (1 - tau) * eps,  target v = x - eps,
+                               sampling integrates tau: 0 -> 1 (tau_k = k / n).
+pi0 ("noise_at_one"):          x_t = t * eps + (1 - t) * x,        target u = eps - x,
+                               sampling integrates t: 1 -> 0 (t_k = 1 - k / n, dt = -1/n).
+
+MoSS denoises the physical futures m_{t+1:t+H} with the action chunk A_t under the same
+convention, by default with one shared tau (paper §3.3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class FlowConvention:
+    name: str  # "clean_at_one" | "noise_at_one"
+
+    def __post_init__(self) -> None:
+        if self.name not in ("clean_at_one", "noise_at_one"):
+            raise ValueError(f"flow convention '{self.name}' not in clean_at_one, noise_at_one")
+
+    def _b(self, tau: Tensor, like: Tensor) -> Tensor:
+        return tau.to(like.dtype).reshape(-1, *([1] * (like.dim() - 1)))
+
+    def interpolate(self, x: Tensor, eps: Tensor, tau: Tensor) -> Tensor:
+        """x, eps [B, ...], tau [B] -> noisy sample."""
+        t = self._b(tau, x)
+        return t * x + (1 - t) * eps if self.name == "clean_at_one" else t * eps + (1 - t) * x
+
+    def target(self, x: Tensor, eps: Tensor) -> Tensor:
+        """The velocity the network regresses."""
+        return x - eps if self.name == "clean_at_one" else eps - x
+
+    def schedule(self, num_steps: int) -> list[tuple[float, float]]:
+        """[(tau_k, dt)] for Euler integration from noise to data."""
+        if self.name == "clean_at_one":
+            return [(k / num_steps, 1.0 / num_steps) for k in range(num_steps)]
+        return [(1.0 - k / num_steps, -1.0 / num_steps) for k in range(num_steps)]
+
+    @property
+    def clean_time(self) -> float:
+        """The tau at which a sample is clean data (the past window lives here)."""
+        return 1.0 if self.name == "clean_at_one" else 0.0
+
+
+CLEAN_AT_ONE = FlowConvention("clean_at_one")
+NOISE_AT_ONE = FlowConvention("noise_at_one")
+
+
+def flow_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean squared error over [B, H, d], counting only mask [B, H] (or [B, H, d]) entries."""
+    err = (pred - target).square()
+    if mask is None:
+        return err.mean()
+    if mask.dim() == err.dim() - 1:
+        mask = mask[..., None].expand_as(err)
+    mask = mask.to(err.dtype)
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)

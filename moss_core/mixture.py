@@ -1,0 +1,95 @@
+"""Running a mixture of members layer by layer (the engine under every expert).
+
+Members run in lockstep: at a joint layer all members' q/k/v go through one
+``joint_attention``; at a local layer each member runs alone.  RoPE positions are shared
+over the concatenated sequence (cumsum of validity, as pi0 computes them), so appending a
+stream after the existing members leaves their positions untouched.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from moss_core.attention import MemberQKV, block_causal_mask, joint_attention
+from moss_core.experts.base import LayerKV, Member, MemberTokens
+
+
+@dataclass
+class MixtureResult:
+    hidden: list[Tensor | None]  # per member final hidden [B, T_i, D_i] (None: cached member)
+    cache: list[LayerKV | None]  # per member K/V per joint layer, for members marked static
+    attention: list[Tensor] = field(default_factory=list)  # per joint layer [B, N, M, M]
+
+
+def run_mixture(
+    members: list[Member],
+    tokens: list[MemberTokens],
+    cache: list[LayerKV | None] | None = None,
+    capture: bool = False,
+) -> MixtureResult:
+    """Run all members through all layers.
+
+    members: the mixture, same depth and block kinds per layer (asserted).
+    tokens:  per member, from ``member.embed``.  A member whose entry in ``cache`` is given
+             contributes its cached keys/values and no queries (its x may be None).
+    cache:   per member LayerKV or None.  When None, K/V of ``static`` members are recorded
+             and returned so later denoising steps can pass them back.
+    capture: return per joint layer the attention mass between members [B, N, M, M].
+    """
+    depth = len(members[0].blocks)
+    for i, m in enumerate(members):
+        if len(m.blocks) != depth:
+            raise ValueError(f"member {i} has depth {len(m.blocks)}, member 0 has {depth}: streams must mirror the expert")
+    cached = cache if cache is not None else [None] * len(members)
+    record = cache is None
+    new_cache: list[LayerKV | None] = [LayerKV() if (record and m.static) else None for m in members]
+
+    valid = torch.cat([t.valid for t in tokens], dim=1)  # [B, S]
+    ar = torch.cat([t.ar.to(valid.device) for t in tokens], dim=0)  # [S]
+    full_mask = block_causal_mask(valid, ar)  # [B, S, S]
+    positions = torch.cumsum(valid.to(torch.int64), dim=1) - 1  # [B, S]
+    bounds, s0 = [], 0
+    for t in tokens:
+        bounds.append((s0, s0 + t.valid.shape[1]))
+        s0 += t.valid.shape[1]
+    query_rows = torch.cat(
+        [torch.arange(a, b, device=valid.device) for (a, b), c in zip(bounds, cached) if c is None]
+    )
+    mask = full_mask[:, query_rows]  # [B, T, S]
+
+    xs = [t.x for t in tokens]
+    attention = []
+    joint_index = 0
+    for layer in range(depth):
+        blocks = [m.blocks[layer] for m in members]
+        kinds = {bool(b.joint) for b in blocks}
+        if len(kinds) != 1:
+            raise ValueError(f"layer {layer}: members disagree on the block kind (joint vs local)")
+        if kinds == {False}:
+            xs = [x if c is not None else b(x, t.cond) for b, x, t, c in zip(blocks, xs, tokens, cached)]
+            continue
+        parts, carries = [], []
+        for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached)):
+            if c is not None:
+                parts.append(MemberQKV(None, c.k[joint_index], c.v[joint_index]))
+                carries.append(None)
+                continue
+            a, e = bounds[i]
+            qkv, carry = b.qkv(x, t.cond, positions[:, a:e])
+            parts.append(qkv)
+            carries.append(carry)
+            if new_cache[i] is not None:
+                new_cache[i].k.append(qkv.k)
+                new_cache[i].v.append(qkv.v)
+        outs, mass = joint_attention(parts, mask, capture=capture)
+        if mass is not None:
+            attention.append(mass)
+        xs = [
+            x if o is None else b.finish(x, o, carry, t.cond)
+            for b, x, o, carry, t in zip(blocks, xs, outs, carries, tokens)
+        ]
+        joint_index += 1
+    return MixtureResult(hidden=xs, cache=new_cache if record else list(cached), attention=attention)

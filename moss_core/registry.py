@@ -1,0 +1,192 @@
+"""The single door to everything moss knows by name.
+
+Four groups, each filled from the Python entry-point group of the same name:
+
+    moss.modalities   -> ModalitySpec          (tactile, torque, force, wrench, ...)
+    moss.embodiments  -> EmbodimentSpec        (franka, openarm_inspire, robosuite_panda, ...)
+    moss.experts      -> ActionExpert subclass (gr00t_n15, pi0, ...)
+    moss.backbones    -> Backbone subclass     (lowdim, image, cached, ...)
+
+The built-ins register through the same entry points in ``pyproject.toml`` as a
+third-party package does, so nothing here knows any plugin by name.  Loading a
+group imports each entry point in isolation: a plugin that raises on import is
+recorded (name, package, error) and reported, the others still load.  Two
+packages claiming one name in one group is a configuration error that names
+both packages.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib.metadata as md
+from dataclasses import dataclass, field
+from typing import Any
+
+GROUPS = ("modalities", "embodiments", "experts", "backbones")
+
+
+class RegistryError(Exception):
+    """Base class: every registry error reads as one clear line."""
+
+
+class UnknownGroupError(RegistryError):
+    def __init__(self, group: str):
+        super().__init__(f"unknown registry group '{group}'; known groups: {', '.join(GROUPS)}")
+
+
+class UnknownNameError(RegistryError, KeyError):
+    def __init__(self, group: str, name: str, known: list[str], failed: dict[str, str] | None = None):
+        self.group, self.name, self.known = group, name, known
+        singular = group[:-1]
+        msg = f"unknown {singular} '{name}'; known {group}: {', '.join(sorted(known)) or '(none)'}"
+        close = difflib.get_close_matches(name, known, n=1)
+        if close:
+            msg += f" (did you mean '{close[0]}'?)"
+        if failed and name in failed:
+            msg = f"{singular} '{name}' failed to load: {failed[name]}"
+        super().__init__(msg)
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.args[0]
+
+
+class DuplicateNameError(RegistryError):
+    def __init__(self, group: str, name: str, packages: list[str]):
+        self.group, self.name, self.packages = group, name, packages
+        super().__init__(
+            f"{group[:-1]} '{name}' is registered by more than one package: {' and '.join(packages)}; "
+            "uninstall one or rename its entry point"
+        )
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One registered object, with where it came from."""
+
+    group: str
+    name: str
+    obj: Any
+    package: str  # distribution name ("moss", "my-proximity-plugin", "<runtime>")
+    target: str  # "module:attr" of the entry point
+
+
+@dataclass(frozen=True)
+class Failure:
+    group: str
+    name: str
+    package: str
+    target: str
+    error: str
+
+
+@dataclass
+class _Group:
+    entries: dict[str, Entry] = field(default_factory=dict)
+    failures: dict[str, Failure] = field(default_factory=dict)
+
+
+class Registry:
+    """Entry points loaded on first use, per group; runtime registrations on top."""
+
+    def __init__(self) -> None:
+        self._groups: dict[str, _Group] = {}
+        self._runtime: dict[str, dict[str, Entry]] = {g: {} for g in GROUPS}
+
+    # -- loading ---------------------------------------------------------------------------
+    def _check(self, group: str) -> None:
+        if group not in GROUPS:
+            raise UnknownGroupError(group)
+
+    def _load(self, group: str) -> _Group:
+        self._check(group)
+        if group in self._groups:
+            return self._groups[group]
+        loaded = _Group()
+        claimed: dict[str, list[tuple[str, str]]] = {}
+        for ep in md.entry_points(group=f"moss.{group}"):
+            package = ep.dist.name if ep.dist is not None else "<unknown>"
+            claims = claimed.setdefault(ep.name, [])
+            if (package, ep.value) not in claims:  # the same dist seen twice on sys.path is one claim
+                claims.append((package, ep.value))
+        for name, claims in claimed.items():
+            if len({p for p, _ in claims}) > 1 or len(claims) > 1:
+                raise DuplicateNameError(group, name, sorted({f"{p} ({v})" for p, v in claims}))
+            package, target = claims[0]
+            try:
+                module, _, attr = target.partition(":")
+                obj = importlib_import(module)
+                for part in attr.split(".") if attr else []:
+                    obj = getattr(obj, part)
+            except Exception as exc:  # a broken plugin must not break the others
+                loaded.failures[name] = Failure(group, name, package, target, f"{type(exc).__name__}: {exc}")
+                continue
+            loaded.entries[name] = Entry(group, name, obj, package, target)
+        self._groups[group] = loaded
+        return loaded
+
+    def reload(self) -> None:
+        """Forget what was loaded (after installing a plugin into the running interpreter)."""
+        self._groups.clear()
+
+    # -- queries ---------------------------------------------------------------------------
+    def entries(self, group: str) -> list[Entry]:
+        g = self._load(group)
+        merged = dict(g.entries)
+        for name, entry in self._runtime[group].items():
+            if name in merged and merged[name].package != entry.package:
+                raise DuplicateNameError(group, name, sorted([merged[name].package, entry.package]))
+            merged[name] = entry
+        return [merged[n] for n in sorted(merged)]
+
+    def failures(self, group: str) -> list[Failure]:
+        return list(self._load(group).failures.values())
+
+    def names(self, group: str) -> list[str]:
+        return [e.name for e in self.entries(group)]
+
+    def entry(self, group: str, name: str) -> Entry:
+        for e in self.entries(group):
+            if e.name == name:
+                return e
+        failed = {f.name: f"{f.error} (from package {f.package}, {f.target})" for f in self.failures(group)}
+        raise UnknownNameError(group, name, self.names(group), failed)
+
+    def get(self, group: str, name: str) -> Any:
+        return self.entry(group, name).obj
+
+    # -- runtime registration (tests, notebooks) -------------------------------------------
+    def register(self, group: str, name: str, obj: Any, package: str = "<runtime>") -> Any:
+        self._check(group)
+        existing = self._runtime[group].get(name)
+        if existing is not None and existing.package != package:
+            raise DuplicateNameError(group, name, sorted([existing.package, package]))
+        self._runtime[group][name] = Entry(group, name, obj, package, "<runtime>")
+        return obj
+
+    def unregister(self, group: str, name: str) -> None:
+        self._runtime[group].pop(name, None)
+
+
+def importlib_import(module: str):
+    import importlib
+
+    return importlib.import_module(module)
+
+
+REGISTRY = Registry()
+
+
+def get_modality(name: str):
+    return REGISTRY.get("modalities", name)
+
+
+def get_embodiment(name: str):
+    return REGISTRY.get("embodiments", name)
+
+
+def get_expert(name: str):
+    return REGISTRY.get("experts", name)
+
+
+def get_backbone(name: str):
+    return REGISTRY.get("backbones", name)

@@ -1,0 +1,229 @@
+"""Specs: what a modality and an embodiment declare.  Frozen dataclasses, no torch state.
+
+A third-party modality needs nothing more than
+
+    proximity = ModalitySpec(name="proximity", dim=4)
+
+and an entry point ``[project.entry-points."moss.modalities"] proximity = "my_pkg:proximity"``.
+It then gets the default encoder (past window ``[B, H, dim] -> tokens [B, T, D]``) and the
+default prediction head (tokens ``[B, H, D] -> future velocity [B, H, dim]``).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from torch import nn
+
+# (dim, width, horizon) -> module mapping past window [B, H, dim] to tokens [B, T, width]
+EncoderFactory = Callable[[int, int, int], nn.Module]
+# (width, dim, horizon) -> module mapping stream tokens [B, H, width] to velocity [B, H, dim]
+HeadFactory = Callable[[int, int, int], nn.Module]
+
+
+class SpecError(ValueError):
+    """A spec that disagrees with itself or with another spec; the message names both sides."""
+
+
+@dataclass(frozen=True)
+class ModalitySpec:
+    """One physical sensing modality.
+
+    name:       registry name, also the dataset key suffix (``observation.<name>``).
+    dim:        channels per time step, d_i.
+    encoder:    factory for the past-window encoder (default: per-step MLP + position).
+    head:       factory for the future-prediction head (default: LayerNorm + linear).
+    units:      physical unit of the signal, for tables and plots ("N", "N m", ...).
+    channel_names: optional per-channel labels (len == dim).
+    normalization: "mean_std" (default), "min_max" or "identity"; applied by the data
+                processor, never inside the model.
+    sensors:    embodiment-family -> "module:attr" of a sensor adapter factory, imported
+                only when a simulator or robot asks for it (e.g. {"robosuite": "..."}).
+    """
+
+    name: str
+    dim: int
+    encoder: EncoderFactory | None = None
+    head: HeadFactory | None = None
+    units: str = ""
+    channel_names: tuple[str, ...] | None = None
+    normalization: str = "mean_std"
+    sensors: Mapping[str, str] = field(default_factory=dict)
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name.isidentifier():
+            raise SpecError(f"modality name '{self.name}' must be a Python identifier")
+        if not isinstance(self.dim, int) or self.dim <= 0:
+            raise SpecError(f"modality '{self.name}': dim must be a positive int, got {self.dim!r}")
+        if self.channel_names is not None and len(self.channel_names) != self.dim:
+            raise SpecError(
+                f"modality '{self.name}': {len(self.channel_names)} channel_names for dim {self.dim}"
+            )
+        if self.normalization not in ("mean_std", "min_max", "identity"):
+            raise SpecError(
+                f"modality '{self.name}': normalization '{self.normalization}' not in mean_std, min_max, identity"
+            )
+
+    @property
+    def key(self) -> str:
+        """Dataset / observation key, LeRobot style."""
+        return f"observation.{self.name}"
+
+    def make_encoder(self, width: int, horizon: int) -> nn.Module:
+        from moss_core.encoders import StepEncoder
+
+        factory = self.encoder or StepEncoder
+        return factory(self.dim, width, horizon)
+
+    def make_head(self, width: int, horizon: int) -> nn.Module:
+        from moss_core.encoders import LinearHead
+
+        factory = self.head or LinearHead
+        return factory(width, self.dim, horizon)
+
+    def sensor_adapter(self, family: str):
+        """Import and return the sensor adapter factory for ``family`` (e.g. "robosuite")."""
+        if family not in self.sensors:
+            raise SpecError(
+                f"modality '{self.name}' has no sensor adapter for '{family}'; it has: "
+                f"{', '.join(sorted(self.sensors)) or '(none)'}"
+            )
+        import importlib
+
+        module, _, attr = self.sensors[family].partition(":")
+        obj = importlib.import_module(module)
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    dim: int
+    kind: str = "absolute_joint_position"
+    names: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class StateSpec:
+    dim: int
+    names: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    name: str
+    height: int
+    width: int
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """A physical sensor the robot carries; its key is the modality it feeds."""
+
+    modality: str
+    dim: int
+    rate_hz: float | None = None
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class EmbodimentSpec:
+    name: str
+    action: ActionSpec
+    state: StateSpec
+    cameras: tuple[CameraSpec, ...] = ()
+    sensors: Mapping[str, SensorSpec] = field(default_factory=dict)
+    fps: float = 20.0
+    family: str = "real"  # "real" or a simulator family ("robosuite") selecting sensor adapters
+    description: str = ""
+    source: str = "<inline>"  # file it was read from
+
+    # -- loading -----------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "<inline>") -> "EmbodimentSpec":
+        where = f"embodiment file {source}"
+        try:
+            name = data["name"]
+            action = data["action"]
+            state = data["state"]
+        except KeyError as exc:
+            raise SpecError(f"{where}: missing required key {exc.args[0]!r} (need name, [action], [state])") from None
+        for section, table in (("action", action), ("state", state)):
+            if "dim" not in table:
+                raise SpecError(f"{where}: [{section}] needs 'dim'")
+            names = table.get("names")
+            if names is not None and len(names) != table["dim"]:
+                raise SpecError(f"{where}: [{section}] has dim {table['dim']} but {len(names)} names")
+        sensors = {}
+        for mod, table in data.get("sensors", {}).items():
+            if "dim" not in table:
+                raise SpecError(f"{where}: [sensors.{mod}] needs 'dim'")
+            sensors[mod] = SensorSpec(
+                modality=mod,
+                dim=int(table["dim"]),
+                rate_hz=table.get("rate_hz"),
+                description=table.get("description", ""),
+            )
+        return cls(
+            name=name,
+            action=ActionSpec(
+                dim=int(action["dim"]),
+                kind=action.get("kind", "absolute_joint_position"),
+                names=tuple(action["names"]) if "names" in action else None,
+            ),
+            state=StateSpec(dim=int(state["dim"]), names=tuple(state["names"]) if "names" in state else None),
+            cameras=tuple(CameraSpec(c["name"], int(c["height"]), int(c["width"])) for c in data.get("cameras", [])),
+            sensors=sensors,
+            fps=float(data.get("fps", 20.0)),
+            family=data.get("family", "real"),
+            description=data.get("description", ""),
+            source=source,
+        )
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "EmbodimentSpec":
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise SpecError(f"embodiment file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise SpecError(f"embodiment file {path} is not valid TOML: {exc}") from None
+        return cls.from_dict(data, source=str(path))
+
+    # -- validation --------------------------------------------------------------------------
+    def check_modalities(self, modalities: Mapping[str, ModalitySpec]) -> None:
+        """Every requested modality needs a sensor on this robot with the spec's dim.
+
+        The check is dimension-aware per channel group: a sensor may carry an integer number
+        of modality instances (openarm_inspire: force 12-d = 2 hands x 6-d).
+        """
+        for name, spec in modalities.items():
+            if name not in self.sensors:
+                raise SpecError(
+                    f"embodiment '{self.name}' has no sensor for modality '{name}'; its sensors: "
+                    f"{', '.join(sorted(self.sensors)) or '(none)'}"
+                )
+            sensor_dim = self.sensors[name].dim
+            if sensor_dim != spec.dim and sensor_dim % spec.dim != 0:
+                raise SpecError(
+                    f"dimension mismatch for '{name}': embodiment '{self.name}' sensor has dim {sensor_dim}, "
+                    f"modality spec declares dim {spec.dim} (sensor dim must equal it or be a multiple)"
+                )
+
+    def sensor_dim(self, modality: str) -> int:
+        return self.sensors[modality].dim
+
+    def instances(self, modality: str, spec: ModalitySpec) -> int:
+        """How many copies of ``spec`` the sensor carries (2 hands x 6-d force -> 2)."""
+        return self.sensors[modality].dim // spec.dim
+
+    @property
+    def num_camera_pixels(self) -> int:
+        return sum(c.height * c.width for c in self.cameras)
+
