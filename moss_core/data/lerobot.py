@@ -169,7 +169,7 @@ def column_to_numpy(col: pa.ChunkedArray | pa.Array, shape: list[int], key: str 
         arr = arr.flatten()
     if arr.null_count:
         raise DatasetError(f"column '{key}' holds {arr.null_count} null values")
-    values = arr.to_numpy(zero_copy_only=False)
+    values = np.array(arr.to_numpy(zero_copy_only=False))  # writable copy, owned by numpy
     size = int(np.prod(shape))
     if values.size != n * size:
         per_row = values.size / max(n, 1)
@@ -212,7 +212,8 @@ class RunningStats:
 
     def to_json(self) -> dict[str, Any]:
         mean = self.total / max(self.count, 1)
-        var = np.maximum(self.total_sq / max(self.count, 1) - np.square(mean), 0.0)
+        with np.errstate(invalid="ignore"):  # inf in a column (written with check_finite=False)
+            var = np.maximum(self.total_sq / max(self.count, 1) - np.square(mean), 0.0)
         return {"mean": mean.tolist(), "std": np.sqrt(var).tolist(), "min": self.minimum.tolist(),
                 "max": self.maximum.tolist(), "count": [self.count]}
 
