@@ -73,17 +73,19 @@ class ModalitySpec:
         """Dataset / observation key, LeRobot style."""
         return f"observation.{self.name}"
 
-    def make_encoder(self, width: int, horizon: int) -> nn.Module:
+    def make_encoder(self, width: int, horizon: int, dim: int | None = None) -> nn.Module:
+        """Past-window encoder; ``dim`` overrides self.dim for a sensor carrying several
+        instances (2 hands x 6-d force = 12)."""
         from moss_core.encoders import StepEncoder
 
         factory = self.encoder or StepEncoder
-        return factory(self.dim, width, horizon)
+        return factory(dim or self.dim, width, horizon)
 
-    def make_head(self, width: int, horizon: int) -> nn.Module:
+    def make_head(self, width: int, horizon: int, dim: int | None = None) -> nn.Module:
         from moss_core.encoders import LinearHead
 
         factory = self.head or LinearHead
-        return factory(width, self.dim, horizon)
+        return factory(width, dim or self.dim, horizon)
 
     def sensor_adapter(self, family: str):
         """Import and return the sensor adapter factory for ``family`` (e.g. "robosuite")."""

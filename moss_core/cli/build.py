@@ -1,9 +1,97 @@
-"""`moss build` and `moss list`."""
+"""`moss build` (a MoSS model from names, with its table) and `moss list` (the registry)."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+from typing import Optional
+
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from moss_core.cli.errors import handled
+
+# Wide enough for the build table when piped (rich falls back to 80 columns otherwise).
+console = Console(width=None if sys.stdout.isatty() else 150)
 
 
 def register(app: typer.Typer) -> None:
-    pass
+    app.command("build")(build)
+    app.command("list")(list_cmd)
+
+
+def build(
+    embodiment: str = typer.Option("franka", "--embodiment", "-e", help="registered name or path to a TOML file"),
+    modalities: str = typer.Option("tactile,torque", "--modalities", "-m", help="comma-separated; '' for none"),
+    expert: str = typer.Option("gr00t_n15", "--expert", help="registered action expert"),
+    size: str = typer.Option("small", "--size", help="expert size: small | full"),
+    backbone: str = typer.Option("lowdim", "--backbone", help="registered backbone producing h_t"),
+    variant: str = typer.Option("moss", "--variant", help="moss | single_stream | base"),
+    no_future_prediction: bool = typer.Option(False, "--no-future-prediction"),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
+    context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
+) -> None:
+    """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
+    import torch
+
+    from moss_core.builder import build_from_config, load_expert_weights, make_config
+    from moss_core.report import model_table
+
+    with handled():
+        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
+        # Without --out or --weights nothing needs real memory: build on the meta device.
+        real = out is not None or weights is not None
+        with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
+            if real:
+                model = build_from_config(config)
+            else:
+                with torch.device("meta"):
+                    model = build_from_config(config)
+            report = load_expert_weights(model, weights) if weights is not None else None
+        console.print(model_table(model, context_tokens=context_tokens, weights_report=report))
+        if out is not None:
+            with console.status(f"writing {out}..."):
+                model.save_pretrained(out)
+            console.print(f"wrote {out / 'config.json'} and {out / 'model.safetensors'}")
+
+
+def list_cmd(
+    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones (default: all)"),
+) -> None:
+    """Show every registered modality, embodiment, expert and backbone, and the package it came from."""
+    from moss_core.registry import GROUPS, REGISTRY, UnknownGroupError
+
+    with handled():
+        if group is not None and group not in GROUPS:
+            raise UnknownGroupError(group)
+        failures = []
+        for g in [group] if group else GROUPS:
+            table = Table(title=g, title_justify="left")
+            for col in ("name", "details", "package"):
+                table.add_column(col)
+            for e in REGISTRY.entries(g):
+                table.add_row(e.name, _details(g, e.obj), e.package)
+            console.print(table)
+            failures += REGISTRY.failures(g)
+        if failures:
+            for f in failures:
+                console.print(f"[red]error:[/] {f.group[:-1]} '{f.name}' from package {f.package} failed to load: {f.error}")
+            raise typer.Exit(1)
+
+
+def _details(group: str, obj) -> str:
+    if group == "modalities":
+        return f"dim {obj.dim}" + (f", {obj.units}" if obj.units else "") + (f" - {obj.description}" if obj.description else "")
+    if group == "embodiments":
+        sensors = ", ".join(f"{k} {v.dim}" for k, v in obj.sensors.items()) or "none"
+        return f"action {obj.action.dim} ({obj.action.kind}), state {obj.state.dim}, sensors: {sensors}"
+    if group == "experts":
+        sizes = ", ".join(obj.configs)
+        flow = getattr(getattr(obj, "flow", None), "name", "?")
+        return f"sizes: {sizes}; flow: {flow}"
+    if group == "backbones":
+        return "reads: " + (", ".join(obj.input_keys) or "-")
+    return ""
+

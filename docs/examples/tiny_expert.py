@@ -1,0 +1,126 @@
+"""A complete user-defined action expert: the smallest thing moss can wrap with streams.
+
+One member; every block is a joint pre-norm transformer block (so every layer becomes joint
+cross-modal attention); h_t enters as a pooled conditioning vector added to the tokens.
+Register it from your own package:
+
+    [project.entry-points."moss.experts"]
+    tiny = "my_pkg.tiny_expert:TinyExpert"
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from moss_core.attention import MemberQKV
+from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, MixtureBlock, PhysicalMember
+from moss_core.flow import CLEAN_AT_ONE
+
+
+@dataclass(frozen=True)
+class TinyConfig(ExpertConfig):
+    width: int = 32
+    depth: int = 2
+    num_heads: int = 2
+    head_dim: int = 16
+
+
+def time_features(tau: Tensor, width: int) -> Tensor:
+    """tau [B] -> sinusoidal features [B, width]"""
+    half = width // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=tau.device) / half)
+    ang = tau[:, None] * 1000.0 * freqs
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+class Block(MixtureBlock):
+    joint = True
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        d, n, h = cfg.width, cfg.num_heads, cfg.head_dim
+        self.n, self.h = n, h
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv_proj = nn.Linear(d, 3 * n * h)
+        self.out = nn.Linear(n * h, d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+
+    def qkv(self, x, cond, positions):
+        B, T, _ = x.shape
+        q, k, v = self.qkv_proj(self.norm1(x)).reshape(B, T, 3, self.n, self.h).unbind(2)
+        return MemberQKV(q, k, v), None
+
+    def finish(self, x, attn, carry, cond):
+        x = x + self.out(attn)
+        return x + self.mlp(self.norm2(x))
+
+
+class TinyMember(PhysicalMember):
+    """Used both as the action member and (mirrored) as a physical stream."""
+
+    def __init__(self, cfg: TinyConfig, dim: int):
+        super().__init__()
+        self.cfg = cfg
+        self.inp = nn.Linear(dim, cfg.width)
+        self.time = nn.Linear(cfg.width, cfg.width)
+        self.cond = nn.Linear(cfg.cond_dim, cfg.width)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def embed(self, ctx, noisy, tau, past=None, extra=None):
+        h = ctx  # pooled h_t [B, Dh]
+        parts = []
+        if past is not None:
+            parts.append(past)
+        if extra is not None:
+            parts.append(extra)
+        if noisy is not None:
+            parts.append(self.inp(noisy) + self.time(time_features(tau, self.cfg.width))[:, None])
+        x = torch.cat(parts, dim=1) + self.cond(h)[:, None]
+        B, T = x.shape[:2]
+        return MemberTokens(x, torch.ones(B, T, dtype=torch.bool, device=x.device), torch.zeros(T, dtype=torch.long))
+
+    def readout(self, x, tokens):
+        return self.norm(x[:, -self.cfg.horizon:])
+
+
+class ActionMember(TinyMember):
+    def __init__(self, cfg: TinyConfig):
+        super().__init__(cfg, cfg.action_dim)
+        self.head = nn.Linear(cfg.width, cfg.action_dim)
+
+    def readout(self, x, tokens):
+        return self.head(super().readout(x, tokens))
+
+
+class TinyExpert(ActionExpert):
+    name = "tiny"
+    configs = {"small": TinyConfig(horizon=8, action_dim=8, state_dim=16, cond_dim=16, num_inference_steps=4)}
+    flow = CLEAN_AT_ONE
+
+    def __init__(self, config: TinyConfig):
+        super().__init__(config)
+        self.action = ActionMember(config)
+        self.state = nn.Linear(config.state_dim, config.cond_dim)
+
+    @property
+    def width(self) -> int:
+        return self.config.width
+
+    def observe(self, obs):
+        m = obs.feature_mask.to(obs.features.dtype)[..., None]
+        pooled = (obs.features * m).sum(1) / m.sum(1).clamp_min(1.0)
+        return pooled + self.state(obs.state)
+
+    def members(self) -> list[Member]:
+        return [self.action]
+
+    def mirror(self, dim: int) -> PhysicalMember:
+        return TinyMember(self.config, dim)
+
+    def sample_time(self, batch_size, generator=None, device=None):
+        return torch.rand(batch_size, generator=generator, device=device)

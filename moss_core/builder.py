@@ -1,0 +1,163 @@
+"""build_policy: any registered expert + N physical streams, from names.
+
+    model = build_policy("franka", ["tactile", "torque"], expert="gr00t_n15", size="full")
+
+Everything is looked up in the registry (moss_core.registry); nothing here knows a plugin by
+name.  Validation happens before any tensor is allocated: unknown names list the known ones
+with a closest match, a modality the embodiment has no sensor for or a dimension that
+disagrees are errors naming both sides.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterable
+
+from moss_core.model import MossConfig, MossModel
+from moss_core.registry import REGISTRY
+from moss_core.specs import EmbodimentSpec, ModalitySpec, SpecError
+
+
+def resolve_embodiment(embodiment: str | Path | EmbodimentSpec) -> EmbodimentSpec:
+    if isinstance(embodiment, EmbodimentSpec):
+        return embodiment
+    if _is_path(embodiment):
+        return EmbodimentSpec.from_toml(embodiment)
+    return REGISTRY.get("embodiments", str(embodiment))
+
+
+def resolve_modalities(names: Iterable[str] | str | None) -> dict[str, ModalitySpec]:
+    if names is None:
+        return {}
+    if isinstance(names, str):
+        names = [n for n in names.split(",") if n.strip()]
+    specs: dict[str, ModalitySpec] = {}
+    for n in names:
+        n = n.strip()
+        if n in specs:
+            raise SpecError(f"modality '{n}' requested twice")
+        specs[n] = REGISTRY.get("modalities", n)
+    return specs
+
+
+def make_config(
+    embodiment: str | Path | EmbodimentSpec,
+    modalities: Iterable[str] | str | None = None,
+    expert: str = "gr00t_n15",
+    size: str = "small",
+    backbone: str = "lowdim",
+    variant: str = "moss",
+    future_prediction: bool = True,
+    shared_tau: bool = True,
+    backbone_kwargs: dict[str, Any] | None = None,
+    expert_overrides: dict[str, Any] | None = None,
+) -> MossConfig:
+    emb = resolve_embodiment(embodiment)
+    specs = resolve_modalities(modalities)
+    emb.check_modalities(specs)
+    expert_cls = REGISTRY.get("experts", expert)
+    REGISTRY.get("backbones", backbone)  # unknown backbone fails here, before building
+    if size not in expert_cls.configs:
+        raise SpecError(f"expert '{expert}' has no size '{size}'; sizes: {', '.join(expert_cls.configs)}")
+    horizon = dict(expert_overrides or {}).get("horizon", expert_cls.configs[size].horizon)
+    return MossConfig(
+        # a file given by path is remembered by path, a registered one by name
+        embodiment=str(embodiment) if _is_path(embodiment) else emb.name,
+        expert=expert,
+        size=size,
+        modalities=tuple(specs),
+        modality_dims=tuple(emb.sensor_dim(m) for m in specs),
+        backbone=backbone,
+        backbone_kwargs=dict(backbone_kwargs or {}),
+        expert_overrides=dict(expert_overrides or {}),
+        variant="base" if variant == "moss" and not specs else variant,
+        future_prediction=future_prediction,
+        shared_tau=shared_tau,
+        action_dim=emb.action.dim,
+        state_dim=emb.state.dim,
+        horizon=horizon,
+    )
+
+
+def _is_path(embodiment) -> bool:
+    return isinstance(embodiment, Path) or (isinstance(embodiment, str) and (embodiment.endswith(".toml") or "/" in embodiment))
+
+
+def build_from_config(config: MossConfig) -> MossModel:
+    expert_cls = REGISTRY.get("experts", config.expert)
+    expert = expert_cls.from_size(config.size, **config.expert_overrides)
+    backbone_cls = REGISTRY.get("backbones", config.backbone)
+    backbone = backbone_cls(
+        out_dim=expert.config.cond_dim, state_dim=config.state_dim,
+        embodiment=resolve_embodiment(config.embodiment), **config.backbone_kwargs,
+    )
+    specs = {m: REGISTRY.get("modalities", m) for m in config.modalities}
+    return MossModel(config, expert, backbone, specs)
+
+
+def build_policy(
+    embodiment: str | Path | EmbodimentSpec = "franka",
+    modalities: Iterable[str] | str | None = ("tactile", "torque"),
+    expert: str = "gr00t_n15",
+    size: str = "small",
+    backbone: str = "lowdim",
+    variant: str = "moss",
+    future_prediction: bool = True,
+    shared_tau: bool = True,
+    backbone_kwargs: dict[str, Any] | None = None,
+    expert_overrides: dict[str, Any] | None = None,
+    weights: str | Path | None = None,
+) -> MossModel:
+    """Build a MoSS model.  ``weights``: a pretrained expert checkpoint (file, shard index or
+    folder) loaded into ``model.expert``; the streams stay freshly initialised."""
+    config = make_config(
+        embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
+        backbone_kwargs, expert_overrides,
+    )
+    model = build_from_config(config)
+    if weights is not None:
+        load_expert_weights(model, weights)
+    return model
+
+
+def load_expert_weights(model: MossModel, path: str | Path):
+    """Load a reference checkpoint into the expert; returns the loader's report."""
+    load = getattr(type(model.expert), "load_checkpoint", None)
+    if load is None:
+        raise SpecError(f"expert '{model.config.expert}' has no checkpoint loader")
+    report = load(model.expert, path)
+    model.weights_report = report
+    return report
+
+
+def example_batch(model: MossModel, batch_size: int = 1, context_tokens: int = 256, generator=None) -> dict[str, Any]:
+    """A random batch with every key the model reads, at the model's dims (for shape checks,
+    FLOP counts and smoke tests).  Follows the model's device (works on "meta")."""
+    import torch
+
+    cfg, B, H = model.config, batch_size, model.config.horizon
+    dev = next(model.parameters()).device
+    rand = lambda *s: torch.randn(*s, generator=generator, device=dev)  # noqa: E731
+    batch: dict[str, Any] = {
+        "observation.state": rand(B, cfg.state_dim),
+        "action": rand(B, H, cfg.action_dim),
+        "action_is_pad": torch.zeros(B, H, dtype=torch.bool, device=dev),
+        "task": ["pick up the object"] * B,
+    }
+    env_dim = cfg.backbone_kwargs.get("env_dim", 0)
+    if cfg.backbone == "lowdim" and env_dim:
+        batch["observation.environment_state"] = rand(B, env_dim)
+    if cfg.backbone == "cached":
+        width = cfg.backbone_kwargs.get("feature_dim") or model.expert.config.cond_dim
+        batch["observation.vlm_features"] = rand(B, context_tokens, width)
+        batch["observation.vlm_mask"] = torch.ones(B, context_tokens, dtype=torch.bool, device=dev)
+    if cfg.backbone == "image":
+        emb = resolve_embodiment(cfg.embodiment)
+        for cam in emb.cameras:
+            batch[f"observation.images.{cam.name}"] = rand(B, 3, cam.height, cam.width)
+    for m, d in zip(cfg.modalities, cfg.modality_dims):
+        key = f"observation.{m}"
+        batch[f"{key}.past"], batch[f"{key}.future"] = rand(B, H, d), rand(B, H, d)
+        batch[f"{key}.past_is_pad"] = torch.zeros(B, H, dtype=torch.bool, device=dev)
+        batch[f"{key}.future_is_pad"] = torch.zeros(B, H, dtype=torch.bool, device=dev)
+    return batch

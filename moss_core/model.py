@@ -1,0 +1,327 @@
+"""The MoSS model: a pretrained action expert V_psi plus N physical streams V_phi_i (paper §3.1).
+
+    mixture = expert.members() + [stream_1.member, ..., stream_N.member]
+
+Every stream mirrors the action member (same depth, heads, head_dim, block kinds) and is
+randomly initialised; at each self-attention layer all members attend jointly
+(moss_core.attention), everything else stays per stream.  A stream whose sensor is absent
+is masked out of the joint attention as keys, so the action output equals that of the model
+built without it.  With no streams the model computes exactly what the bare expert computes.
+
+Variants (the paper's baselines and ablations):
+    "moss"          decoupled streams (default)
+    "single_stream" TA-VLA style: each modality's past window is encoded into tokens that
+                    join the expert's own token sequence (no separate stream)
+    "base"          the bare expert, no physical input
+``future_prediction=False`` keeps the streams but drops the noisy future window and L_phy.
+
+Objective (paper §3.3): L = L_act + lambda_phy * L_phy,
+    L_act = || v_psi - target(A_t, eps) ||^2,
+    L_phy = sum_i || v_phi_i - target(m^i_{t+1:t+H}, eps_i) ||^2,
+with one shared flow time tau by default (``shared_tau=False``: one tau per stream).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from moss_core.experts.base import ActionExpert, MemberTokens, Observation, PhysicalMember
+from moss_core.flow import flow_loss
+from moss_core.mixture import run_mixture
+from moss_core.specs import ModalitySpec
+
+VARIANTS = ("moss", "single_stream", "base")
+
+
+@dataclass(frozen=True)
+class MossConfig:
+    """Everything needed to rebuild the model (saved as config.json beside the weights)."""
+
+    embodiment: str
+    expert: str
+    size: str = "small"
+    modalities: tuple[str, ...] = ()
+    modality_dims: tuple[int, ...] = ()  # sensor dims on this embodiment, same order
+    backbone: str = "lowdim"
+    backbone_kwargs: dict[str, Any] = field(default_factory=dict)
+    expert_overrides: dict[str, Any] = field(default_factory=dict)
+    variant: str = "moss"
+    future_prediction: bool = True
+    shared_tau: bool = True
+    action_dim: int = 0  # the embodiment's action width (<= the expert's padded width)
+    state_dim: int = 0
+    horizon: int = 16  # H, from the expert config
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant '{self.variant}' not in {', '.join(VARIANTS)}")
+        if len(self.modalities) != len(self.modality_dims):
+            raise ValueError("modalities and modality_dims differ in length")
+        if self.variant == "base" and self.modalities:
+            raise ValueError(f"variant 'base' takes no modalities, got {', '.join(self.modalities)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["modalities"], d["modality_dims"] = list(self.modalities), list(self.modality_dims)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "MossConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown MossConfig field(s) {sorted(unknown)}; known: {sorted(known)}")
+        d = dict(d)
+        d["modalities"] = tuple(d.get("modalities", ()))
+        d["modality_dims"] = tuple(d.get("modality_dims", ()))
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+class PhysicalStream(nn.Module):
+    """V_phi_i: the modality's encoder (past window -> tokens), a member mirroring the
+    action expert, and the modality's prediction head (tokens -> future velocity)."""
+
+    def __init__(self, spec: ModalitySpec, dim: int, expert: ActionExpert, future_prediction: bool = True):
+        super().__init__()
+        self.name, self.dim = spec.name, dim
+        self.future_prediction = future_prediction
+        H, D = expert.config.horizon, expert.width
+        self.encoder = spec.make_encoder(D, H, dim)
+        self.member: PhysicalMember = expert.mirror(dim)
+        self.head = spec.make_head(D, H, dim) if future_prediction else None
+
+    def embed(self, ctx: Any, past: Tensor, past_is_pad: Tensor | None, present: Tensor | None,
+              noisy_future: Tensor | None, tau: Tensor) -> MemberTokens:
+        """past [B, H, d] (m_{t-H+1:t}), noisy_future [B, H, d] or None, tau [B] -> tokens."""
+        past_tokens = self.encoder(past)  # [B, Tp, D]
+        tokens = self.member.embed(ctx, noisy_future if self.future_prediction else None, tau, past=past_tokens)
+        B, Tp = past_tokens.shape[:2]
+        valid = torch.ones(B, tokens.valid.shape[1], dtype=torch.bool, device=past.device)
+        if past_is_pad is not None and past_is_pad.shape[1] == Tp:
+            valid[:, :Tp] = ~past_is_pad.bool()
+        if present is not None:
+            valid &= present.bool()[:, None]
+        tokens.valid = valid & tokens.valid
+        return tokens
+
+    def predict(self, hidden: Tensor, tokens: MemberTokens) -> Tensor:
+        """final hidden of this member -> future velocity [B, H, d]"""
+        return self.head(self.member.readout(hidden, tokens))
+
+
+class SingleStreamTokens(nn.Module):
+    """TA-VLA-style baseline: every modality's past window becomes tokens inside the
+    expert's own sequence (concatenated as ``extra`` tokens)."""
+
+    def __init__(self, specs: dict[str, ModalitySpec], dims: dict[str, int], expert: ActionExpert):
+        super().__init__()
+        H, D = expert.config.horizon, expert.width
+        self.encoders = nn.ModuleDict({m: specs[m].make_encoder(D, H, dims[m]) for m in specs})
+        self.kind = nn.Parameter(torch.randn(len(specs), D) * 0.02)
+
+    def forward(self, pasts: dict[str, Tensor], present: dict[str, Tensor | None]) -> Tensor:
+        """pasts {m: [B, H, d]} -> extra tokens [B, sum_m T_m, D] (a dead sensor is zeroed)."""
+        out = []
+        for i, (m, enc) in enumerate(self.encoders.items()):
+            x = pasts[m]
+            if present.get(m) is not None:
+                x = x * present[m].to(x.dtype)[:, None, None]
+            out.append(enc(x) + self.kind[i])
+        return torch.cat(out, dim=1)
+
+
+@dataclass
+class SampleOutput:
+    actions: Tensor  # [B, H, A] in the (normalised) space the model was trained in
+    futures: dict[str, Tensor]  # {m: [B, H, d]}
+    attention: list[Tensor] | None = None  # per joint layer [B, N, M, M], mean over denoising steps
+    members: list[str] = field(default_factory=list)
+
+
+class MossModel(nn.Module):
+    """backbone -> h_t;  expert members + physical stream members -> velocities."""
+
+    def __init__(self, config: MossConfig, expert: ActionExpert, backbone: nn.Module,
+                 specs: dict[str, ModalitySpec]):
+        super().__init__()
+        self.config = config
+        self.expert = expert
+        self.backbone = backbone
+        self.flow = expert.flow
+        dims = dict(zip(config.modalities, config.modality_dims))
+        self.streams = nn.ModuleDict()
+        self.single: SingleStreamTokens | None = None
+        if config.variant == "moss":
+            for m in config.modalities:
+                self.streams[m] = PhysicalStream(specs[m], dims[m], expert, config.future_prediction)
+        elif config.variant == "single_stream" and config.modalities:
+            self.single = SingleStreamTokens({m: specs[m] for m in config.modalities}, dims, expert)
+        ecfg = expert.config
+        if config.action_dim > ecfg.action_dim or config.state_dim > ecfg.state_dim:
+            raise ValueError(
+                f"embodiment action/state dims ({config.action_dim}, {config.state_dim}) exceed the expert's "
+                f"padded dims ({ecfg.action_dim}, {ecfg.state_dim})"
+            )
+
+    # -- parameter groups (the recipe freezes by group) ---------------------------------------
+    def expert_parameters(self):
+        return self.expert.parameters()
+
+    def stream_parameters(self):
+        yield from self.streams.parameters()
+        if self.single is not None:
+            yield from self.single.parameters()
+
+    def backbone_parameters(self):
+        return self.backbone.parameters()
+
+    @property
+    def predicts_futures(self) -> bool:
+        """True when the model has an L_phy term (stage 1 trains on it)."""
+        return bool(self.streams) and self.config.future_prediction
+
+    @property
+    def member_names(self) -> list[str]:
+        names = ["vlm_prefix" if m.static else "action" for m in self.expert.members()]
+        return names + list(self.streams)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _pad(self, x: Tensor, width: int) -> Tensor:
+        return F.pad(x, (0, width - x.shape[-1])) if x.shape[-1] < width else x
+
+    def observation(self, batch: dict[str, Any]) -> Observation:
+        feats, mask = self.backbone(batch)
+        state = batch["observation.state"]
+        B = state.shape[0]
+        emb = batch.get("embodiment_id")
+        if emb is None:
+            emb = torch.zeros(B, dtype=torch.long, device=state.device)
+        return Observation(feats, mask, self._pad(state, self.expert.config.state_dim), emb)
+
+    def _physical_inputs(self, batch: dict[str, Any], m: str):
+        key = f"observation.{m}"
+        if f"{key}.past" not in batch:
+            raise KeyError(f"batch has no '{key}.past' for modality '{m}' (model modalities: {', '.join(self.config.modalities)})")
+        return batch[f"{key}.past"], batch.get(f"{key}.past_is_pad"), batch.get(f"{key}.present")
+
+    # -- the velocity field ------------------------------------------------------------------
+    def velocity(self, batch: dict[str, Any], ctx: Any, noisy_actions: Tensor, tau: Tensor,
+                 noisy_futures: dict[str, Tensor], stream_tau: dict[str, Tensor],
+                 cache=None, capture: bool = False):
+        """noisy_actions [B, H, A_e], tau [B], noisy_futures {m: [B, H, d]} ->
+        (v_act [B, H, A_e], {m: v_phy [B, H, d]}, MixtureResult)."""
+        members = self.expert.members()
+        ai = self.expert.action_index
+        extra = None
+        if self.single is not None:
+            pasts = {m: self._physical_inputs(batch, m)[0] for m in self.config.modalities}
+            present = {m: self._physical_inputs(batch, m)[2] for m in self.config.modalities}
+            extra = self.single(pasts, present)
+        tokens = []
+        for i, mem in enumerate(members):
+            if i == ai:
+                kw = {"extra": extra} if extra is not None else {}
+                tokens.append(mem.embed(ctx, noisy_actions, tau, **kw))
+            else:
+                tokens.append(mem.embed(ctx, None, None))
+        for m, stream in self.streams.items():
+            past, past_pad, present = self._physical_inputs(batch, m)
+            tokens.append(stream.embed(ctx, past, past_pad, present, noisy_futures.get(m), stream_tau[m]))
+        all_members = members + [s.member for s in self.streams.values()]
+        result = run_mixture(all_members, tokens, cache=cache, capture=capture)
+        v_act = members[ai].readout(result.hidden[ai], tokens[ai])
+        v_phy = {}
+        if self.config.future_prediction:
+            for j, (m, stream) in enumerate(self.streams.items()):
+                k = len(members) + j
+                v_phy[m] = stream.predict(result.hidden[k], tokens[k])
+        return v_act, v_phy, result
+
+    # -- training ----------------------------------------------------------------------------
+    def compute_loss(self, batch: dict[str, Any], lambda_phy: float = 0.1, use_action_loss: bool = True,
+                     generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """-> {"loss", "act", "phy", "phy/<m>"}; stage 1 passes use_action_loss=False."""
+        actions = batch["action"]
+        B, H, A = actions.shape
+        if H != self.config.horizon:
+            raise ValueError(f"action chunk has {H} steps, model horizon is {self.config.horizon}")
+        dev = actions.device
+        ctx = self.expert.observe(self.observation(batch))
+        a = self._pad(actions, self.expert.config.action_dim)
+        eps = torch.randn(a.shape, generator=generator, device=dev, dtype=a.dtype)
+        tau = self.expert.sample_time(B, generator=generator, device=dev)  # [B]
+        noisy_a = self.flow.interpolate(a, eps, tau)  # A_t^tau
+        noisy_f, targets, taus = {}, {}, {}
+        for m in self.streams:
+            taus[m] = tau if self.config.shared_tau else self.expert.sample_time(B, generator=generator, device=dev)
+            if self.config.future_prediction:
+                fut = batch[f"observation.{m}.future"]  # m_{t+1:t+H}
+                eps_m = torch.randn(fut.shape, generator=generator, device=dev, dtype=fut.dtype)
+                noisy_f[m] = self.flow.interpolate(fut, eps_m, taus[m])
+                targets[m] = self.flow.target(fut, eps_m)
+        v_act, v_phy, _ = self.velocity(batch, ctx, noisy_a, tau, noisy_f, taus)
+        act_mask = ~batch["action_is_pad"].bool() if "action_is_pad" in batch else None
+        l_act = flow_loss(v_act[..., :A], self.flow.target(a, eps)[..., :A], act_mask)
+        out: dict[str, Tensor] = {"act": l_act}
+        l_phy = actions.new_zeros(())
+        for m, v in v_phy.items():
+            mask = ~batch[f"observation.{m}.future_is_pad"].bool() if f"observation.{m}.future_is_pad" in batch else None
+            present = batch.get(f"observation.{m}.present")
+            if present is not None:  # a dead sensor has no target
+                keep = present.bool()[:, None].expand(B, H)
+                mask = keep if mask is None else mask & keep
+            out[f"phy/{m}"] = flow_loss(v, targets[m], mask)
+            l_phy = l_phy + out[f"phy/{m}"]
+        out["phy"] = l_phy
+        out["loss"] = l_act + lambda_phy * l_phy if use_action_loss else l_phy
+        return out
+
+    # -- inference ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, batch: dict[str, Any], generator: torch.Generator | None = None,
+               num_steps: int | None = None, capture: bool = False) -> SampleOutput:
+        """Euler integration of actions and physical futures together, in the expert's time
+        convention; static members' (pi0 prefix) K/V are computed once and reused."""
+        state = batch["observation.state"]
+        B, dev, dt_ = state.shape[0], state.device, state.dtype
+        H, ecfg = self.config.horizon, self.expert.config
+        n = num_steps or ecfg.num_inference_steps
+        ctx = self.expert.observe(self.observation(batch))
+        x = torch.randn(B, H, ecfg.action_dim, generator=generator, device=dev, dtype=dt_)
+        fut = {}
+        if self.config.future_prediction:
+            fut = {m: torch.randn(B, H, s.dim, generator=generator, device=dev, dtype=dt_) for m, s in self.streams.items()}
+        cache, attn = None, None
+        for tau_k, dt in self.flow.schedule(n):
+            tau = torch.full((B,), tau_k, device=dev, dtype=dt_)
+            v_act, v_phy, res = self.velocity(batch, ctx, x, tau, fut, {m: tau for m in self.streams}, cache, capture)
+            cache = res.cache
+            x = x + dt * v_act
+            fut = {m: fut[m] + dt * v_phy[m] for m in v_phy}
+            if capture:
+                attn = res.attention if attn is None else [a + b for a, b in zip(attn, res.attention)]
+        if attn is not None:
+            attn = [a / n for a in attn]
+        return SampleOutput(x[..., : self.config.action_dim], fut, attn, self.member_names)
+
+    # -- weights -----------------------------------------------------------------------------
+    def save_pretrained(self, out_dir) -> None:
+        from moss_core.weights import save_model
+
+        save_model(self, out_dir)
+
+    @classmethod
+    def from_pretrained(cls, path) -> "MossModel":
+        from moss_core.weights import load_model
+
+        return load_model(path)
