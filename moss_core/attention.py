@@ -97,7 +97,7 @@ def joint_attention(
         logits = (q @ k.transpose(-1, -2)) * head_dim**-0.5
         if bias is not None:
             logits = logits + bias
-        probs = logits.float().softmax(dim=-1).to(q.dtype)  # [B, N, T, S]
+        probs = logits.to(torch.promote_types(q.dtype, torch.float32)).softmax(dim=-1).to(q.dtype)  # [B, N, T, S]
         out = probs @ v
         mass = _member_mass(members, probs, mask)
     else:
