@@ -1,0 +1,1 @@
+"""Loaders for released expert checkpoints (safetensors, single file, sharded or a folder)."""

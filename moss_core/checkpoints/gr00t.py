@@ -1,0 +1,400 @@
+"""Load and save GR00T N1.5 action-head weights in the released safetensors layout.
+
+Accepted inputs: a ``.safetensors`` file, a ``model.safetensors.index.json`` (sharded) or a
+folder holding either.  Keys are read as Isaac-GR00T stores them
+(``action_head.model.transformer_blocks.0.attn1.to_q.weight``, ``action_head.state_encoder.
+layer1.W``, ...) with any leading prefix before ``action_head.`` accepted (LeRobot stores
+``_groot_model.action_head.*``).  Every other tensor (``backbone.*``: the Eagle VLM and its
+projector) is skipped without being read and listed in the report.
+
+The config comes from the folder's ``config.json`` (its ``action_head_cfg``: Isaac-GR00T's
+field names, see CONFIG_FIELDS) when there is one; fields it lacks are inferred from the
+tensor shapes (layers, widths, embodiments, ...).  Head counts are not visible in shapes:
+without a config they follow from ``head_dim`` (GR00T N1.5: 48 in the DiT, 64 in
+vl_self_attention).
+
+    config, state_dict, report = load_gr00t_n15("GR00T-N1.5-3B/")
+    expert, report = gr00t_from_checkpoint("GR00T-N1.5-3B/")
+    save_gr00t_n15(expert, "out/", max_shard_bytes=2**30)     # same layout, reloadable
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import tempfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import Tensor
+
+from moss_core.experts.gr00t_n15 import GR00T_N15, GR00TConfig
+
+HEAD = "action_head."
+INDEX = "model.safetensors.index.json"
+SINGLE = "model.safetensors"
+
+# action_head_cfg field -> GR00TConfig field
+CONFIG_FIELDS = {
+    "action_horizon": "horizon",
+    "action_dim": "action_dim",
+    "max_state_dim": "state_dim",
+    "backbone_embedding_dim": "cond_dim",
+    "num_inference_timesteps": "num_inference_steps",
+    "hidden_size": "hidden_size",
+    "max_num_embodiments": "num_embodiments",
+    "num_target_vision_tokens": "num_future_tokens",
+    "max_seq_len": "max_seq_len",
+    "add_pos_embed": "add_pos_embed",
+    "use_vlln": "use_vlln",
+    "noise_beta_alpha": "noise_beta_alpha",
+    "noise_beta_beta": "noise_beta_beta",
+    "noise_s": "noise_s",
+    "num_timestep_buckets": "num_timestep_buckets",
+}
+DIT_FIELDS = {"num_layers": "num_layers", "num_attention_heads": "num_heads", "attention_head_dim": "head_dim", "dropout": "dropout"}
+VL_FIELDS = {"num_layers": "vl_layers", "num_attention_heads": "vl_heads", "attention_head_dim": "vl_head_dim"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit gr00t_n15; the message names the tensor or field."""
+
+
+@dataclass
+class LoadReport:
+    files: list[str]
+    prefix: str  # what stood before "action_head." in the keys ("" or "_groot_model.")
+    config_source: str  # "config.json", "config.json + shapes", "shapes" or "given"
+    loaded: int = 0
+    skipped: list[str] = field(default_factory=list)  # keys not read (backbone.* etc.)
+    dtype: str = ""
+
+    @property
+    def skipped_groups(self) -> dict[str, int]:
+        """Skipped tensors counted by their first two key components (``backbone.eagle_model``)."""
+        return dict(Counter(".".join(k.split(".")[:2]) for k in self.skipped))
+
+    def __str__(self) -> str:
+        groups = ", ".join(f"{g} ({n})" for g, n in sorted(self.skipped_groups.items())) or "none"
+        return (
+            f"gr00t_n15 checkpoint: {self.loaded} action-head tensors ({self.dtype}) from {len(self.files)} file(s), "
+            f"key prefix '{self.prefix}{HEAD}', config from {self.config_source}; skipped {len(self.skipped)}: {groups}"
+        )
+
+
+# -- reading ------------------------------------------------------------------------------------
+def _files(path: Path) -> tuple[list[Path], dict[str, Path] | None, Path]:
+    """-> (safetensors files, key -> file map for sharded checkpoints, folder)."""
+    if path.is_dir():
+        if (path / INDEX).exists():
+            return _files(path / INDEX)
+        if (path / SINGLE).exists():
+            return [path / SINGLE], None, path
+        found = sorted(path.glob("*.safetensors"))
+        if not found:
+            raise CheckpointError(f"{path} holds no {INDEX}, {SINGLE} or *.safetensors file")
+        return found, None, path
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.name.endswith(".index.json"):
+        index = json.loads(path.read_text())
+        if "weight_map" not in index:
+            raise CheckpointError(f"{path} has no 'weight_map'")
+        weight_map = {k: path.parent / f for k, f in index["weight_map"].items()}
+        return sorted(set(weight_map.values())), weight_map, path.parent
+    if path.suffix == ".safetensors":
+        return [path], None, path.parent
+    raise CheckpointError(f"{path}: expected a .safetensors file, a *.index.json or a folder")
+
+
+def _head_key(key: str) -> tuple[str, str] | None:
+    """'_groot_model.action_head.model.x' -> ('_groot_model.', 'model.x'); None if not head."""
+    i = key.find(HEAD)
+    if i < 0 or (i > 0 and key[i - 1] != "."):
+        return None
+    return key[:i], key[i + len(HEAD):]
+
+
+def read_action_head_cfg(folder: Path) -> dict | None:
+    """config.json's ``action_head_cfg`` (Isaac-GR00T layout), or None when absent."""
+    p = Path(folder) / "config.json"
+    if not p.exists():
+        return None
+    cfg = json.loads(p.read_text())
+    return cfg.get("action_head_cfg")
+
+
+def config_from_action_head_cfg(cfg: dict, base: GR00TConfig) -> GR00TConfig:
+    """Overlay Isaac-GR00T's action_head_cfg fields on ``base``; reject what gr00t_n15 does
+    not implement (sinusoidal per-block positions, no interleaving, other norms)."""
+    values = {CONFIG_FIELDS[k]: v for k, v in cfg.items() if k in CONFIG_FIELDS and v is not None}
+    dit = cfg.get("diffusion_model_cfg") or {}
+    values.update({DIT_FIELDS[k]: v for k, v in dit.items() if k in DIT_FIELDS})
+    vl = cfg.get("vl_self_attention_cfg") or {}
+    values.update({VL_FIELDS[k]: v for k, v in vl.items() if k in VL_FIELDS})
+    for section, sub in (("diffusion_model_cfg", dit), ("vl_self_attention_cfg", vl)):
+        if sub.get("positional_embeddings") is not None:
+            raise CheckpointError(
+                f"action_head_cfg.{section}.positional_embeddings = {sub['positional_embeddings']!r}; "
+                "gr00t_n15 implements only null (as released GR00T N1.5)"
+            )
+    if dit.get("interleave_self_attention", True) is not True:
+        raise CheckpointError("action_head_cfg.diffusion_model_cfg.interleave_self_attention must be true")
+    if dit.get("norm_type", "ada_norm") != "ada_norm":
+        raise CheckpointError(f"diffusion_model_cfg.norm_type {dit['norm_type']!r} not supported; allowed: 'ada_norm'")
+    cfg_out = dataclasses.replace(base, **values)
+    checks = (
+        ("input_embedding_dim", cfg.get("input_embedding_dim"), cfg_out.width, "num_attention_heads x attention_head_dim"),
+        ("diffusion_model_cfg.cross_attention_dim", dit.get("cross_attention_dim"), cfg_out.cond_dim, "backbone_embedding_dim"),
+        ("diffusion_model_cfg.output_dim", dit.get("output_dim"), cfg_out.hidden_size, "hidden_size"),
+    )
+    for name, got, want, what in checks:
+        if got is not None and got != want:
+            raise CheckpointError(f"action_head_cfg.{name} = {got} but gr00t_n15 needs it equal to {what} = {want}")
+    return cfg_out
+
+
+def config_to_action_head_cfg(c: GR00TConfig) -> dict:
+    """GR00TConfig -> Isaac-GR00T's action_head_cfg dict (what save_gr00t_n15 writes)."""
+    out: dict[str, Any] = {k: getattr(c, v) for k, v in CONFIG_FIELDS.items()}
+    out.update(
+        input_embedding_dim=c.width,
+        max_action_dim=c.action_dim,
+        diffusion_model_cfg={**{k: getattr(c, v) for k, v in DIT_FIELDS.items()}, "cross_attention_dim": c.cond_dim,
+                             "output_dim": c.hidden_size, "interleave_self_attention": True, "norm_type": "ada_norm",
+                             "final_dropout": True, "positional_embeddings": None},
+        vl_self_attention_cfg={**{k: getattr(c, v) for k, v in VL_FIELDS.items()}, "dropout": c.dropout,
+                               "final_dropout": True, "positional_embeddings": None},
+    )
+    return out
+
+
+def infer_config(shapes: dict[str, tuple[int, ...]], head_dim: int = 48, vl_head_dim: int = 64, base: GR00TConfig | None = None) -> GR00TConfig:
+    """Shapes of the action-head tensors (keys without ``action_head.``) -> config.
+
+    Needs head_dim / vl_head_dim to split widths into heads (not visible in shapes);
+    horizon, steps and noise parameters come from ``base`` (default: the released head)."""
+    base = base or GR00T_N15.configs["full"]
+
+    def shape(key: str) -> tuple[int, ...]:
+        if key not in shapes:
+            raise CheckpointError(f"cannot infer the gr00t_n15 config: checkpoint lacks action_head.{key}")
+        return shapes[key]
+
+    def count(pattern: str) -> int:
+        rx = re.compile(pattern)
+        return len({m.group(1) for k in shapes if (m := rx.match(k))})
+
+    D = shape("model.transformer_blocks.0.attn1.to_q.weight")[0]
+    E, state_dim, hidden = shape("state_encoder.layer1.W")
+    use_vlln = "vlln.weight" in shapes
+    cond_dim = shape("model.transformer_blocks.0.attn1.to_k.weight")[1]
+    values = dict(
+        num_layers=count(r"model\.transformer_blocks\.(\d+)\."),
+        num_heads=D // head_dim,
+        head_dim=head_dim,
+        cond_dim=cond_dim,
+        hidden_size=hidden,
+        state_dim=state_dim,
+        num_embodiments=E,
+        action_dim=shape("action_decoder.layer2.W")[2],
+        num_future_tokens=shape("future_tokens.weight")[0],
+        add_pos_embed="position_embedding.weight" in shapes,
+        use_vlln=use_vlln,
+    )
+    if D % head_dim:
+        raise CheckpointError(f"DiT width {D} is not a multiple of head_dim {head_dim}; pass head_dim=")
+    if values["add_pos_embed"]:
+        values["max_seq_len"] = shapes["position_embedding.weight"][0]
+    if use_vlln:
+        if cond_dim % vl_head_dim:
+            raise CheckpointError(f"vl width {cond_dim} is not a multiple of vl_head_dim {vl_head_dim}; pass vl_head_dim=")
+        values.update(vl_layers=count(r"vl_self_attention\.transformer_blocks\.(\d+)\."), vl_heads=cond_dim // vl_head_dim,
+                      vl_head_dim=vl_head_dim)
+    return dataclasses.replace(base, **values)
+
+
+def expected_shapes(config: GR00TConfig) -> dict[str, tuple[int, ...]]:
+    """Every state-dict key of GR00T_N15(config) and its shape (built on the meta device)."""
+    with torch.device("meta"):
+        model = GR00T_N15(config)
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
+
+
+def load_gr00t_n15(
+    path: str | os.PathLike,
+    config: GR00TConfig | None = None,
+    head_dim: int = 48,
+    vl_head_dim: int = 64,
+    **overrides: Any,
+) -> tuple[GR00TConfig, dict[str, Tensor], LoadReport]:
+    """Read a GR00T N1.5 checkpoint's action head.
+
+    path:      .safetensors file, *.index.json, or a folder with either
+    config:    use this config instead of config.json / shape inference
+    head_dim, vl_head_dim: head widths used when heads must be inferred from shapes
+    overrides: GR00TConfig fields to set on top (e.g. horizon=16, dropout=0.0)
+    returns:   (config, state_dict with ``action_head.`` and its prefix removed, report)
+    raises CheckpointError naming missing tensors, or a tensor whose shape does not match.
+    """
+    files, weight_map, folder = _files(Path(path))
+    key_file: dict[str, Path] = {}
+    for f in files:
+        with safe_open(str(f), framework="pt") as sf:
+            for k in sf.keys():
+                key_file[k] = f
+    if weight_map is not None:
+        missing_files = sorted({str(f) for f in weight_map.values() if not f.exists()})
+        if missing_files:
+            raise CheckpointError(f"shard(s) named in the index are missing: {', '.join(missing_files)}")
+
+    head: dict[str, str] = {}  # stripped key -> stored key
+    prefixes: set[str] = set()
+    skipped = []
+    for k in sorted(key_file):
+        hk = _head_key(k)
+        if hk is None:
+            skipped.append(k)
+            continue
+        prefixes.add(hk[0])
+        head[hk[1]] = k
+    if not head:
+        raise CheckpointError(f"{path}: no '{HEAD}*' tensors among {len(key_file)} (is this a GR00T N1.5 checkpoint?)")
+    if len(prefixes) > 1:
+        raise CheckpointError(f"{path}: action-head keys under several prefixes {sorted(prefixes)}")
+
+    shapes = {}
+    for short, k in head.items():
+        with safe_open(str(key_file[k]), framework="pt") as sf:
+            shapes[short] = tuple(sf.get_slice(k).get_shape())
+
+    if config is not None:
+        cfg, source = config, "given"
+    else:
+        ah = read_action_head_cfg(folder)
+        if ah is not None:  # head widths from the config, so inference splits heads as it says
+            head_dim = (ah.get("diffusion_model_cfg") or {}).get("attention_head_dim", head_dim)
+            vl_head_dim = (ah.get("vl_self_attention_cfg") or {}).get("attention_head_dim", vl_head_dim)
+        inferred = infer_config(shapes, head_dim, vl_head_dim)
+        if ah is not None:
+            cfg, source = config_from_action_head_cfg(ah, inferred), "config.json"
+        else:
+            cfg, source = inferred, "shapes"
+    if overrides:
+        cfg = dataclasses.replace(cfg, **overrides)
+
+    expected = expected_shapes(cfg)
+    missing = sorted(set(expected) - set(shapes))
+    if missing:
+        raise CheckpointError(
+            f"{path}: {len(missing)} tensor(s) gr00t_n15 needs are missing: " + ", ".join(HEAD + m for m in missing)
+        )
+    for k, s in expected.items():
+        if shapes[k] != s:
+            raise CheckpointError(f"tensor {HEAD}{k}: checkpoint shape {list(shapes[k])}, gr00t_n15 ({source} config) expects {list(s)}")
+    unused = sorted(set(shapes) - set(expected))
+    skipped += [head.pop(k) for k in unused]
+
+    state: dict[str, Tensor] = {}
+    by_file: dict[Path, list[str]] = {}
+    for short, k in head.items():
+        by_file.setdefault(key_file[k], []).append(short)
+    for f, shorts in by_file.items():
+        with safe_open(str(f), framework="pt") as sf:
+            for short in shorts:
+                state[short] = sf.get_tensor(head[short])
+    dtypes = sorted({str(t.dtype).removeprefix("torch.") for t in state.values()})
+    report = LoadReport(
+        files=[str(f) for f in files], prefix=prefixes.pop(), config_source=source, loaded=len(state),
+        skipped=sorted(skipped), dtype="/".join(dtypes),
+    )
+    return cfg, state, report
+
+
+def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
+    """Copy a loaded state dict into an expert (strict: same keys and shapes)."""
+    own = expert.state_dict()
+    for k, v in state_dict.items():
+        if k in own and tuple(own[k].shape) != tuple(v.shape):
+            raise CheckpointError(f"tensor {HEAD}{k}: checkpoint shape {list(v.shape)}, expert has {list(own[k].shape)}")
+    result = expert.load_state_dict(state_dict, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise CheckpointError(
+            f"state dict does not fit the expert: missing {result.missing_keys}, unexpected {result.unexpected_keys}"
+        )
+
+
+def gr00t_from_checkpoint(path: str | os.PathLike, dtype: torch.dtype | None = None, **kwargs: Any) -> tuple[GR00T_N15, LoadReport]:
+    """Build a GR00T_N15 from a checkpoint (in the checkpoint's dtype unless ``dtype``)."""
+    cfg, state, report = load_gr00t_n15(path, **kwargs)
+    with torch.device("meta"):
+        expert = GR00T_N15(cfg)
+    expert = expert.to_empty(device="cpu")
+    expert = expert.to(dtype or next(iter(state.values())).dtype)
+    load_into(expert, state)
+    return expert, report
+
+
+# -- writing ------------------------------------------------------------------------------------
+def _atomic(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_gr00t_n15(
+    expert: GR00T_N15,
+    folder: str | os.PathLike,
+    max_shard_bytes: int | None = None,
+    prefix: str = HEAD,
+) -> list[Path]:
+    """Write the expert in the released layout: ``config.json`` (with action_head_cfg) and
+    ``model.safetensors``, or shards ``model-0000i-of-0000n.safetensors`` plus
+    ``model.safetensors.index.json`` when the tensors exceed ``max_shard_bytes``.  Each file
+    is written atomically.  Returns the written paths."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in expert.state_dict().items()}
+    shards: list[dict[str, Tensor]] = [{}]
+    size = 0
+    for k, v in tensors.items():
+        n = v.numel() * v.element_size()
+        if max_shard_bytes is not None and shards[-1] and size + n > max_shard_bytes:
+            shards.append({})
+            size = 0
+        shards[-1][k] = v
+        size += n
+    written = []
+    meta = {"format": "pt"}
+    if len(shards) == 1:
+        p = folder / SINGLE
+        _atomic(p, lambda t: save_file(shards[0], t, metadata=meta))
+        written.append(p)
+    else:
+        weight_map = {}
+        for i, shard in enumerate(shards):
+            name = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
+            _atomic(folder / name, lambda t, s=shard: save_file(s, t, metadata=meta))
+            weight_map.update({k: name for k in shard})
+            written.append(folder / name)
+        index = {"metadata": {"total_size": sum(v.numel() * v.element_size() for v in tensors.values())}, "weight_map": weight_map}
+        _atomic(folder / INDEX, lambda t: Path(t).write_text(json.dumps(index, indent=2)))
+        written.append(folder / INDEX)
+    config = {"model_type": "gr00t_n1_5", "action_horizon": expert.config.horizon, "action_dim": expert.config.action_dim,
+              "action_head_cfg": config_to_action_head_cfg(expert.config)}
+    _atomic(folder / "config.json", lambda t: Path(t).write_text(json.dumps(config, indent=2)))
+    written.append(folder / "config.json")
+    return written

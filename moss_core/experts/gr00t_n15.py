@@ -1,0 +1,383 @@
+"""GR00T N1.5's flow-matching action head (FlowmatchingActionHead) as a moss action expert.
+
+Axis alphabet (moss_core.attention): B batch, T tokens, S vision-language tokens, E
+embodiments, H action horizon (here H is the horizon, not a head dim), A action width,
+D DiT width (= input_embedding_dim = heads * head_dim), Dc width of h_t (cond_dim).
+
+What the head computes, in GR00T's own time convention (clean at tau = 1):
+
+    vl_embs  = vl_self_attention(vlln(h_t))                          once per observation
+    s_emb    = state_encoder(s_t; e)                    [B, 1, D]    CategorySpecificMLP
+    a_emb    = action_encoder(A^tau, t_disc; e) + P[:H]  [B, H, D]    W3 swish(W2 [W1 A^tau, sin(t_disc)])
+    sa_embs  = [s_emb, future_tokens, a_emb]            [B, 1 + 32 + H, D]
+    out      = DiT(sa_embs, h = vl_embs, temb = TimestepEncoder(t_disc))
+    v_psi    = action_decoder(out; e)[:, -H:]            [B, H, A]
+
+with t_disc = floor(tau * 1000).  Training: s ~ Beta(1.5, 1), tau = (0.999 - s) / 0.999,
+A^tau = tau A + (1 - tau) eps, target A - eps.  Sampling: 4 Euler steps at tau_k = k / 4.
+
+Parameter names equal the released checkpoint's keys with ``action_head.`` removed
+(moss_core.checkpoints.gr00t loads them).  In moss the DiT is the action member of a
+mixture: its even (cross-attention) blocks are local, its odd (self-attention) blocks are
+joint, so mirrored physical streams (``mirror``) attend jointly with the action tokens there.
+
+Differences from Isaac-GR00T, all off or equal by default for a released checkpoint:
+  * ``mask_vl_padding`` (default True): padded h_t tokens (feature_mask False) are masked as
+    keys in vl_self_attention and in the cross-attention blocks.  GR00T N1.5 ignores
+    backbone_attention_mask there; with no padding both agree, set False to copy GR00T
+    exactly on padded batches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, Observation, PhysicalMember
+from moss_core.experts.dit import DiT, DiTCond, SelfAttentionTransformer, TimestepEncoder
+from moss_core.flow import CLEAN_AT_ONE, flow_loss
+
+
+@dataclass(frozen=True)
+class GR00TConfig(ExpertConfig):
+    """GR00T N1.5 action-head config.  Field names map to the checkpoint's config.json
+    ``action_head_cfg`` (see moss_core.checkpoints.gr00t.CONFIG_FIELDS)."""
+
+    horizon: int = 16  # action_horizon, H
+    action_dim: int = 32  # A, padded (max_action_dim)
+    state_dim: int = 64  # max_state_dim, padded
+    cond_dim: int = 2048  # backbone_embedding_dim = DiT cross_attention_dim
+    num_inference_steps: int = 4
+    hidden_size: int = 1024  # state-encoder hidden, DiT output_dim, action-decoder width
+    num_layers: int = 16  # DiT blocks
+    num_heads: int = 32
+    head_dim: int = 48  # D = num_heads * head_dim = input_embedding_dim
+    vl_layers: int = 4  # vl_self_attention blocks (width cond_dim)
+    vl_heads: int = 32
+    vl_head_dim: int = 64
+    num_embodiments: int = 32  # max_num_embodiments, E
+    num_future_tokens: int = 32  # num_target_vision_tokens
+    max_seq_len: int = 1024  # rows of position_embedding
+    add_pos_embed: bool = True
+    use_vlln: bool = True
+    dropout: float = 0.2  # DiT and vl_self_attention dropout (identity in eval)
+    noise_beta_alpha: float = 1.5
+    noise_beta_beta: float = 1.0
+    noise_s: float = 0.999
+    num_timestep_buckets: int = 1000
+    mask_vl_padding: bool = True
+
+    def __post_init__(self) -> None:
+        if self.vl_heads * self.vl_head_dim != self.cond_dim and self.use_vlln:
+            raise ValueError(
+                f"gr00t_n15: vl_heads {self.vl_heads} x vl_head_dim {self.vl_head_dim} must equal cond_dim {self.cond_dim}"
+            )
+        if self.num_layers < 2:
+            raise ValueError(f"gr00t_n15: num_layers {self.num_layers} < 2 has no self-attention (joint) block")
+        if self.horizon > self.max_seq_len:
+            raise ValueError(f"gr00t_n15: horizon {self.horizon} exceeds max_seq_len {self.max_seq_len}")
+
+    @property
+    def width(self) -> int:
+        """D = input_embedding_dim = DiT inner dim."""
+        return self.num_heads * self.head_dim
+
+
+# -- encoders -----------------------------------------------------------------------------------
+class CategorySpecificLinear(nn.Module):
+    """y = x W[e] + b[e] with one weight per embodiment e.  W [E, in, out], b [E, out]."""
+
+    def __init__(self, num_categories: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.W = nn.Parameter(0.02 * torch.randn(num_categories, in_dim, out_dim))
+        self.b = nn.Parameter(torch.zeros(num_categories, out_dim))
+
+    def forward(self, x: Tensor, ids: Tensor) -> Tensor:
+        """x [B, T, in], ids [B] -> [B, T, out]"""
+        return torch.bmm(x, self.W[ids]) + self.b[ids][:, None]
+
+
+class CategorySpecificMLP(nn.Module):
+    """layer2(relu(layer1(x; e)); e)."""
+
+    def __init__(self, num_categories: int, in_dim: int, hidden_dim: int, out_dim: int):
+        super().__init__()
+        self.layer1 = CategorySpecificLinear(num_categories, in_dim, hidden_dim)
+        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, out_dim)
+
+    def forward(self, x: Tensor, ids: Tensor) -> Tensor:
+        return self.layer2(F.relu(self.layer1(x, ids)), ids)
+
+
+def sinusoidal_encoding(t: Tensor, dim: int) -> Tensor:
+    """GR00T's SinusoidalPositionalEncoding of the discretised time.  t [B, T] -> [B, T, dim]
+    = [sin(t w_j), cos(t w_j)], w_j = 10000^(-j / (dim/2))."""
+    half = dim // 2
+    freqs = torch.exp(-torch.arange(half, dtype=torch.float32, device=t.device) * (torch.log(torch.tensor(10000.0)) / half))
+    angles = t.float()[..., None] * freqs
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+class MultiEmbodimentActionEncoder(nn.Module):
+    """a_emb = W3(swish(W2([W1(A^tau), sin(t_disc)]))), every W category-specific."""
+
+    def __init__(self, action_dim: int, width: int, num_embodiments: int):
+        super().__init__()
+        self.width = width
+        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, width)
+        self.W2 = CategorySpecificLinear(num_embodiments, 2 * width, width)
+        self.W3 = CategorySpecificLinear(num_embodiments, width, width)
+
+    def forward(self, actions: Tensor, t_disc: Tensor, ids: Tensor) -> Tensor:
+        """actions [B, H, A], t_disc [B] long, ids [B] -> [B, H, D]"""
+        a = self.W1(actions, ids)
+        tau_emb = sinusoidal_encoding(t_disc[:, None].expand(-1, actions.shape[1]), self.width).to(a.dtype)
+        return self.W3(F.silu(self.W2(torch.cat([a, tau_emb], dim=-1), ids)), ids)
+
+
+class FutureEncoder(nn.Module):
+    """The physical stream's MultiEmbodimentActionEncoder, not category-specific (GR00T's
+    plain ActionEncoder): m^tau [B, H, d] -> W3(swish(W2([W1 m^tau, sin(t_disc)]))) [B, H, D]."""
+
+    def __init__(self, dim: int, width: int):
+        super().__init__()
+        self.width = width
+        self.W1 = nn.Linear(dim, width)
+        self.W2 = nn.Linear(2 * width, width)
+        self.W3 = nn.Linear(width, width)
+
+    def forward(self, x: Tensor, t_disc: Tensor) -> Tensor:
+        a = self.W1(x)
+        tau_emb = sinusoidal_encoding(t_disc[:, None].expand(-1, x.shape[1]), self.width).to(a.dtype)
+        return self.W3(F.silu(self.W2(torch.cat([a, tau_emb], dim=-1))))
+
+
+# -- context and members ------------------------------------------------------------------------
+@dataclass
+class GR00TContext:
+    """observe() output, shared by every member and every denoising step.
+
+    vl_embs [B, S, Dc], vl_mask [B, S] bool (None: no masking), state_features [B, 1, D],
+    embodiment_id [B] long.
+    """
+
+    vl_embs: Tensor
+    vl_mask: Tensor | None
+    state_features: Tensor
+    embodiment_id: Tensor
+
+
+def discretise(tau: Tensor, buckets: int) -> Tensor:
+    """t_disc = floor(tau * buckets) as GR00T computes it ((tau * 1000).long())."""
+    return (tau * buckets).long()
+
+
+class GR00TActionMember(Member):
+    """The action stream V_psi: a view onto the expert's modules (it owns no parameters of
+    its own, so the expert's state dict keeps the checkpoint layout)."""
+
+    def __init__(self, expert: "GR00T_N15"):
+        super().__init__()
+        self.config = expert.config
+        self.dit = expert.model
+        self.state_encoder = expert.state_encoder
+        self.action_encoder = expert.action_encoder
+        self.action_decoder = expert.action_decoder
+        self.future_tokens = expert.future_tokens
+        self.position_embedding = expert.position_embedding
+
+    @property
+    def blocks(self) -> nn.ModuleList:  # type: ignore[override]
+        return self.dit.transformer_blocks
+
+    def embed(self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None, **_: Any) -> MemberTokens:
+        """noisy actions A^tau [B, H, A], tau [B] -> sa_embs [B, 1 + F (+ Te) + H, D].
+
+        extra [B, Te, D]: tokens inserted between the future tokens and the action tokens
+        (single-stream TA-VLA baseline: physical tokens inside the expert)."""
+        cfg = self.config
+        if noisy is None or tau is None:
+            raise ValueError("gr00t_n15 action member needs noisy actions [B, H, A] and tau [B]")
+        if noisy.shape[-1] != cfg.action_dim:
+            raise ValueError(f"gr00t_n15: noisy actions have width {noisy.shape[-1]}, expert action_dim is {cfg.action_dim}")
+        B, H = noisy.shape[:2]
+        t_disc = discretise(tau.expand(B) if tau.dim() == 0 else tau, cfg.num_timestep_buckets)
+        a_emb = self.action_encoder(noisy, t_disc, ctx.embodiment_id)
+        if self.position_embedding is not None:
+            a_emb = a_emb + self.position_embedding.weight[:H][None]
+        future = self.future_tokens.weight[None].expand(B, -1, -1)
+        parts = [ctx.state_features, future] + ([extra] if extra is not None else []) + [a_emb]
+        x = torch.cat(parts, dim=1)
+        cond = DiTCond(self.dit.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
+        T = x.shape[1]
+        return MemberTokens(x=x, valid=torch.ones(B, T, dtype=torch.bool, device=x.device),
+                            ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
+
+    def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """Final hidden [B, T, D] -> velocity v_psi [B, H, A] of the last H tokens."""
+        c: DiTCond = tokens.cond
+        out = self.dit.output(x[:, -c.readout_len:], c.temb)  # per token, so slicing first is exact
+        return self.action_decoder(out, c.embodiment_id)
+
+
+class GR00TPhysicalMember(PhysicalMember):
+    """A physical stream V_phi mirroring the DiT: same depth, heads, head_dim and block kinds,
+    its own timestep encoder, AdaLN blocks, cross-attention to the same vl_embs (own
+    weights) and joint self-attention blocks; randomly initialised."""
+
+    def __init__(self, config: GR00TConfig, dim: int):
+        super().__init__()
+        self.config, self.dim = config, dim
+        D = config.width
+        self.model = DiT(config.num_heads, config.head_dim, config.num_layers, config.cond_dim, None, config.dropout)
+        self.future_encoder = FutureEncoder(dim, D)
+        self.position_embedding = nn.Embedding(config.horizon, D)
+        nn.init.normal_(self.position_embedding.weight, std=0.02)
+
+    @property
+    def blocks(self) -> nn.ModuleList:  # type: ignore[override]
+        return self.model.transformer_blocks
+
+    @property
+    def width(self) -> int:
+        return self.config.width
+
+    def embed(
+        self,
+        ctx: GR00TContext,
+        noisy: Tensor | None,
+        tau: Tensor | None,
+        past: Tensor | None = None,
+        present: Tensor | None = None,
+        **_: Any,
+    ) -> MemberTokens:
+        """noisy future m^tau_{t+1:t+H} [B, H, d], tau [B], past tokens [B, Tp, D] (no noise)
+        -> [past, future tokens] [B, Tp + H, D].  present [B] bool: False masks the whole
+        stream out of the joint attention (absent or failed sensor)."""
+        if noisy is None or tau is None:
+            raise ValueError("gr00t_n15 physical member needs the noisy future [B, H, d] and tau [B]")
+        if noisy.shape[-1] != self.dim:
+            raise ValueError(f"physical stream built for {self.dim} channels got a future window of {noisy.shape[-1]}")
+        B, H = noisy.shape[:2]
+        if H > self.config.horizon:
+            raise ValueError(f"future window of {H} steps exceeds the stream's horizon {self.config.horizon}")
+        t_disc = discretise(tau.expand(B) if tau.dim() == 0 else tau, self.config.num_timestep_buckets)
+        future = self.future_encoder(noisy, t_disc) + self.position_embedding.weight[:H][None]
+        x = future if past is None else torch.cat([past, future], dim=1)
+        T = x.shape[1]
+        valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
+        if present is not None:
+            valid = valid & present.to(torch.bool)[:, None]
+        cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
+        return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
+
+    def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """Final hidden [B, T, D] -> the future tokens after the output AdaLN [B, H, D]."""
+        c: DiTCond = tokens.cond
+        return self.model.output(x[:, -c.readout_len:], c.temb)
+
+
+# -- the expert ---------------------------------------------------------------------------------
+class GR00T_N15(ActionExpert):
+    """GR00T N1.5 flow-matching DiT head.  configs: "small" (CPU tests) and "full" (released)."""
+
+    name: ClassVar[str] = "gr00t_n15"
+    flow = CLEAN_AT_ONE
+    configs: ClassVar[dict[str, GR00TConfig]] = {
+        # The released GR00T-N1.5-3B action head.
+        "full": GR00TConfig(),
+        # Same structure, CPU-trainable: 4 DiT layers of 4 heads x 32 (D = 128), one vl
+        # self-attention layer over 64-d h_t, 2 embodiments, padded 32-d actions / 64-d state.
+        "small": GR00TConfig(
+            cond_dim=64, hidden_size=128, num_layers=4, num_heads=4, head_dim=32, vl_layers=1, vl_heads=2,
+            vl_head_dim=32, num_embodiments=2, max_seq_len=64, dropout=0.0,
+        ),
+    }
+    action_index = 0
+
+    def __init__(self, config: GR00TConfig):
+        super().__init__(config)
+        c = config
+        D = c.width
+        self.model = DiT(c.num_heads, c.head_dim, c.num_layers, c.cond_dim, c.hidden_size, c.dropout)
+        self.state_encoder = CategorySpecificMLP(c.num_embodiments, c.state_dim, c.hidden_size, D)
+        self.action_encoder = MultiEmbodimentActionEncoder(c.action_dim, D, c.num_embodiments)
+        self.action_decoder = CategorySpecificMLP(c.num_embodiments, c.hidden_size, c.hidden_size, c.action_dim)
+        self.future_tokens = nn.Embedding(c.num_future_tokens, D)
+        nn.init.normal_(self.future_tokens.weight, std=0.02)
+        self.vlln = nn.LayerNorm(c.cond_dim) if c.use_vlln else None
+        self.vl_self_attention = (
+            SelfAttentionTransformer(c.cond_dim, c.vl_heads, c.vl_head_dim, c.vl_layers, c.dropout) if c.use_vlln else None
+        )
+        self.position_embedding = nn.Embedding(c.max_seq_len, D) if c.add_pos_embed else None
+        if self.position_embedding is not None:
+            nn.init.normal_(self.position_embedding.weight, std=0.02)
+        self.__dict__["_members"] = None  # a plain attribute: the view must not register twice
+
+    @property
+    def width(self) -> int:
+        return self.config.width
+
+    # -- interface --------------------------------------------------------------------------
+    def observe(self, obs: Observation) -> GR00TContext:
+        """h_t [B, S, Dc] -> vl_embs = vl_self_attention(vlln(h_t)); s_t [B, Ds] (or
+        [B, 1, Ds]) -> state token [B, 1, D]."""
+        c = self.config
+        h = obs.features
+        if h.shape[-1] != c.cond_dim:
+            raise ValueError(f"gr00t_n15: features have width {h.shape[-1]}, expert cond_dim is {c.cond_dim}")
+        state = obs.state if obs.state.dim() == 3 else obs.state[:, None]
+        if state.shape[-1] != c.state_dim:
+            raise ValueError(f"gr00t_n15: state has width {state.shape[-1]}, expert state_dim is {c.state_dim} (pad it)")
+        ids = obs.embodiment_id.long()
+        if ids.min() < 0 or ids.max() >= c.num_embodiments:
+            raise ValueError(f"gr00t_n15: embodiment_id {ids.tolist()} outside 0..{c.num_embodiments - 1}")
+        mask = obs.feature_mask.to(torch.bool) if (c.mask_vl_padding and obs.feature_mask is not None) else None
+        if self.vlln is not None:
+            h = self.vl_self_attention(self.vlln(h), mask)
+        return GR00TContext(h, mask, self.state_encoder(state, ids), ids)
+
+    def members(self) -> list[Member]:
+        if self.__dict__["_members"] is None:
+            self.__dict__["_members"] = [GR00TActionMember(self)]
+        return self.__dict__["_members"]
+
+    def mirror(self, dim: int) -> GR00TPhysicalMember:
+        return GR00TPhysicalMember(self.config, dim)
+
+    def sample_time(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> Tensor:
+        """tau = (s_noise - s) / s_noise with s ~ Beta(alpha, beta) (1.5, 1): [B], clean at 1.
+
+        For beta = 1 the Beta draw is exact inverse-CDF sampling s = u^(1/alpha), which
+        honours ``generator``; other betas use torch.distributions.Beta (global RNG)."""
+        c = self.config
+        if c.noise_beta_beta == 1.0:
+            u = torch.rand(batch_size, generator=generator, device=device)
+            s = u.pow(1.0 / c.noise_beta_alpha)
+        else:
+            s = torch.distributions.Beta(c.noise_beta_alpha, c.noise_beta_beta).sample((batch_size,)).to(device)
+        return (c.noise_s - s) / c.noise_s
+
+    # -- bare-expert conveniences -----------------------------------------------------------
+    def loss(self, obs: Observation, actions: Tensor, noise: Tensor, tau: Tensor, action_mask: Tensor | None = None) -> Tensor:
+        """L_act = masked MSE(v_psi(A^tau), A - eps), as GR00T's forward.  actions/noise [B, H, A]."""
+        noisy = self.flow.interpolate(actions, noise, tau)
+        return flow_loss(self.velocity(obs, noisy, tau), self.flow.target(actions, noise), action_mask)
+
+    @torch.no_grad()
+    def sample(self, obs: Observation, noise: Tensor) -> Tensor:
+        """Euler from A^0 = noise [B, H, A]: A += v_psi(A, tau_k) / n at tau_k = k / n."""
+        from moss_core.mixture import run_mixture
+
+        ctx = self.observe(obs)
+        (member,) = self.members()
+        x = noise
+        for tau_k, dt in self.flow.schedule(self.config.num_inference_steps):
+            tau = torch.full((x.shape[0],), tau_k, dtype=x.dtype, device=x.device)
+            tokens = member.embed(ctx, x, tau)
+            x = x + dt * member.readout(run_mixture([member], [tokens]).hidden[0], tokens)
+        return x

@@ -1,0 +1,1 @@
+"""Independent reference implementations the tests compare moss against (no moss imports)."""
