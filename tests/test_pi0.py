@@ -136,6 +136,8 @@ def test_round_trip_is_bit_identical(weights, loaded, tmp_path):
     saved = load_file(single / "model.safetensors")
     assert set(saved) <= set(weights)
     assert all(torch.equal(saved[k], weights[k]) for k in saved)
+    from_file, _ = load_pi0(single / "model.safetensors")  # a single file path works too
+    assert all(torch.equal(v, from_file.state_dict()[k]) for k, v in expert.state_dict().items())
 
 
 def test_missing_tensors_are_listed(weights, tmp_path):
@@ -225,6 +227,16 @@ def test_mirror_shapes_config_and_gradients():
     torch.testing.assert_close(result.hidden[0], bare[0], rtol=0, atol=1e-6)
     torch.testing.assert_close(result.hidden[1][:, 0], bare[1][:, 0], rtol=0, atol=1e-6)
     assert not torch.allclose(result.hidden[1][:, 1:], bare[1][:, 1:])
+    # an absent sensor (present=False) is masked out: the actions are pi0's again
+    absent = stream.embed(ctx, future, t, past=past, present=torch.tensor([False, True]))
+    masked = run_mixture(members, tokens[:2] + [absent]).hidden
+    torch.testing.assert_close(masked[1][0], bare[1][0], rtol=0, atol=1e-6)
+    assert not torch.allclose(masked[1][1], bare[1][1])
+    # no future prediction: past tokens only, nothing to read out
+    past_only = stream.embed(ctx, None, None, past=past)
+    assert past_only.x.shape[1] == 3
+    with pytest.raises(ValueError, match="no future tokens"):
+        stream.readout(past_only.x, past_only)
 
 
 def test_sample_time_is_pi0_beta():

@@ -211,35 +211,47 @@ class PI0Stream(PhysicalMember):
         self.time_mlp_in = nn.Linear(2 * D, D)
         self.time_mlp_out = nn.Linear(D, D)
 
-    def embed(self, ctx: Any, noisy: Tensor, tau: Tensor, past: Tensor | None = None,
+    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None, past: Tensor | None = None,
               present: Tensor | None = None, **_: Tensor) -> MemberTokens:
-        """noisy_future [B, H, d], tau [B], past [B, Tp, D] or None, present [B] bool or None
-        (False: the sensor is absent for that sample; its tokens are masked out)."""
-        if noisy is None or tau is None:
-            raise ValueError("a pi0 stream needs its noisy future window [B, H, d] and flow time tau [B]")
-        if tuple(noisy.shape[1:]) != (self.horizon, self.dim):
-            raise ValueError(f"pi0 stream future window must be [B, {self.horizon}, {self.dim}], got {list(noisy.shape)}")
-        B = noisy.shape[0]
+        """noisy_future [B, H, d] or None, tau [B], past [B, Tp, D] or None, present [B] bool
+        or None (False: the sensor is absent for that sample; its tokens are masked out).
+
+        noisy None (the "no future prediction" ablation) gives the past tokens alone.
+        tokens.cond is the number of future tokens (Gemma blocks ignore cond; readout uses it).
+        """
         D = self.cfg.width
-        future = _time_mixed_tokens(self.in_proj, self.time_mlp_in, self.time_mlp_out,
-                                    noisy.to(self.in_proj.weight.dtype), tau.reshape(B),
-                                    self.min_period, self.max_period)  # [B, H, D]
         parts = []
         if past is not None:
-            if past.shape[0] != B or past.shape[-1] != D:
-                raise ValueError(f"pi0 stream past tokens must be [B={B}, Tp, D={D}], got {list(past.shape)}")
-            parts.append(past.to(future.dtype))
-        parts.append(future)
-        x = torch.cat(parts, dim=1)
+            if past.dim() != 3 or past.shape[-1] != D:
+                raise ValueError(f"pi0 stream past tokens must be [B, Tp, D={D}], got {list(past.shape)}")
+            parts.append(past)
+        if noisy is not None:
+            if tau is None:
+                raise ValueError("a pi0 stream's noisy future window needs its flow time tau [B]")
+            if tuple(noisy.shape[1:]) != (self.horizon, self.dim):
+                raise ValueError(f"pi0 stream future window must be [B, {self.horizon}, {self.dim}], got {list(noisy.shape)}")
+            future = _time_mixed_tokens(self.in_proj, self.time_mlp_in, self.time_mlp_out,
+                                        noisy.to(self.in_proj.weight.dtype), tau.reshape(noisy.shape[0]),
+                                        self.min_period, self.max_period)  # [B, H, D]
+            parts.append(future)
+        if not parts:
+            raise ValueError("a pi0 stream needs past tokens [B, Tp, D], a noisy future window [B, H, d], or both")
+        dtype = self.in_proj.weight.dtype
+        x = torch.cat([p.to(dtype) for p in parts], dim=1)
+        B = x.shape[0]
+        if past is not None and past.shape[0] != B:
+            raise ValueError(f"pi0 stream past tokens have batch {past.shape[0]}, the future window {B}")
         valid = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
         if present is not None:
             valid = valid & present.to(torch.bool).reshape(B, 1)
         ar = torch.zeros(x.shape[1], dtype=torch.int64, device=x.device)
-        return MemberTokens(x=x, valid=valid, ar=ar)
+        return MemberTokens(x=x, valid=valid, ar=ar, cond=0 if noisy is None else self.horizon)
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
         """Final hidden [B, Tp + H, D] -> the future tokens' hidden after RMSNorm, [B, H, D]."""
-        return self.norm(x)[:, -self.horizon :]
+        if not tokens.cond:
+            raise ValueError("this pi0 stream pass had no future tokens to read out (embedded with noisy=None)")
+        return self.norm(x)[:, -tokens.cond :]
 
 
 class PI0(ActionExpert):
