@@ -1,0 +1,368 @@
+"""The two-stage recipe runner (paper §3.3):
+
+    stage 1 (physical alignment)  expert psi frozen (backbone too where the recipe says so),
+                                  streams phi_i trained on  L_phy = sum_i L_flow(m_i future)
+    stage 2 (joint fine-tuning)   everything trained on     L = L_act + lambda_phy * L_phy
+
+Switches: ``one_stage`` (one stage on L for stage1.steps + stage2.steps), ``variant="base"``
+(no streams, stage 1 skipped, L = L_act), ``future_prediction=False`` (no L_phy, so no
+stage 1), ``single_stream`` (physical tokens inside the expert; same recipe), ``init_from``
+(start expert. and backbone. from a base run's checkpoint; streams stay freshly initialised).
+
+Exact resume: the batch at global step s, the modality-dropout draw and the flow noise
+(eps, tau) are pure functions of (seed, s, rank); optimiser + scheduler state are saved with
+each checkpoint, so ``resume`` after a stop at any step ends with the weights of an
+uninterrupted run.  Everything the run needs is checked (recipe, data, model) before the
+run directory is touched.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from moss_core.data.lerobot import DatasetError, LeRobotDataset
+from moss_core.data.normalize import Normalizer
+from moss_core.data.order import batch_indices, dropout_mask
+from moss_core.data.validate import check_keys, check_shapes, check_finite
+from moss_core.data.windows import ENV_KEY, WindowedDataset
+from moss_core.recipe import checkpoint as ckpt
+from moss_core.recipe import distributed as dist_
+from moss_core.recipe.schema import Recipe, RecipeError, apply_overrides, load_recipe, recipe_from_dict
+
+RUN_FILE = "run.json"
+METRICS = "metrics.jsonl"
+CACHED_KEYS = ("observation.vlm_features", "observation.vlm_mask")
+
+
+# ---------------------------------------------------------------------------------------------
+# preparation: data + model, all checks before anything is written
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Prepared:
+    recipe: Recipe
+    data_root: Path
+    dataset: LeRobotDataset
+    windows: WindowedDataset
+    normalizer: Normalizer
+    model: torch.nn.Module
+    frame_keys: list[str]
+
+
+def processor_modes(model_config, specs: Mapping[str, Any], use_env: bool) -> dict[str, str]:
+    """Normalisation per feature: state/action/env mean_std, modality m its spec's mode."""
+    modes = {"observation.state": "mean_std", "action": "mean_std"}
+    if use_env:
+        modes[ENV_KEY] = "mean_std"
+    for m in model_config.modalities:
+        modes[f"observation.{m}"] = specs[m].normalization
+    return modes
+
+
+def prepare(recipe: Recipe, data: str | Path) -> Prepared:
+    from moss_core.builder import build_policy, resolve_embodiment
+    from moss_core.registry import REGISTRY
+
+    root = Path(data)
+    emb = resolve_embodiment(recipe.embodiment)
+    modalities = [] if recipe.variant == "base" else list(recipe.modalities)
+    for m in modalities:
+        REGISTRY.get("modalities", m)  # unknown modality: registry error with the known ones
+    info_path = root / "meta/info.json"
+    if not info_path.exists():
+        raise DatasetError(f"{root} is not a LeRobot dataset: meta/info.json is missing")
+    features = json.loads(info_path.read_text())["features"]  # keys and shapes checked before loading
+    use_env = recipe.backbone == "lowdim" and ENV_KEY in features
+    images = []
+    if recipe.backbone == "image":
+        cams = recipe.backbone_kwargs.get("cameras") or [c.name for c in emb.cameras]
+        images = [f"observation.images.{c}" for c in cams]
+    frame_keys = list(CACHED_KEYS) if recipe.backbone == "cached" else []
+    need = ["observation.state", "action"] + [f"observation.{m}" for m in modalities]
+    need += ([ENV_KEY] if use_env else []) + images + [k for k in frame_keys if k != "observation.vlm_mask"]
+    check_keys(features, need, root)
+    check_shapes(features, emb, modalities)
+    frame_keys = [k for k in frame_keys if k in features]
+    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need])
+    check_finite(ds, need)
+    if len(ds) == 0:
+        raise DatasetError(f"dataset {root} has no frames")
+    backbone_kwargs = dict(recipe.backbone_kwargs)
+    if use_env:
+        backbone_kwargs.setdefault("env_dim", int(np.prod(features[ENV_KEY]["shape"])))
+    if recipe.backbone == "cached" and "observation.vlm_features" in features:
+        backbone_kwargs.setdefault("feature_dim", int(features["observation.vlm_features"]["shape"][-1]))
+    torch.manual_seed(recipe.seed)  # identical initial weights for a seed (and on every rank)
+    model = build_policy(
+        embodiment=recipe.embodiment, modalities=modalities, expert=recipe.expert, size=recipe.size,
+        backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
+        shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
+        expert_overrides=dict(recipe.expert_overrides) or None,
+    )
+    if recipe.init_from:
+        load_init(model, recipe.init_from)
+    specs = {m: REGISTRY.get("modalities", m) for m in model.config.modalities}
+    normalizer = Normalizer.from_dataset(ds, processor_modes(model.config, specs, use_env))
+    windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),
+                              images=images, use_env=use_env)
+    return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys)
+
+
+def load_init(model: torch.nn.Module, path: str | Path) -> list[str]:
+    """Load only ``expert.`` and ``backbone.`` tensors of a checkpoint (a base run's, typically)."""
+    state, _, ck = ckpt.read_checkpoint(path)
+    own = model.state_dict()
+    take = {k: v for k, v in state.items() if k.startswith(("expert.", "backbone."))}
+    wanted = [k for k in own if k.startswith(("expert.", "backbone."))]
+    missing = [k for k in wanted if k not in take]
+    if missing:
+        raise ckpt.CheckpointError(f"init_from {ck}: lacks {len(missing)} expert/backbone tensors, e.g. {missing[:4]}")
+    bad = [k for k in take if k in own and own[k].shape != take[k].shape]
+    if bad:
+        k = bad[0]
+        raise ckpt.CheckpointError(
+            f"init_from {ck}: tensor '{k}' has shape {list(take[k].shape)}, this model {list(own[k].shape)} "
+            "(different expert size or embodiment?)"
+        )
+    model.load_state_dict({k: v for k, v in take.items() if k in own}, strict=False)
+    return sorted(take)
+
+
+# ---------------------------------------------------------------------------------------------
+# schedules and step-level pieces
+# ---------------------------------------------------------------------------------------------
+def lr_factor(step: int, warmup: int, total: int, schedule: str) -> float:
+    """Linear warmup over ``warmup`` steps, then cosine from 1 to 0 (or constant) until ``total``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    if schedule == "constant" or total <= warmup:
+        return 1.0
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def step_generator(seed: int, step: int, rank: int, device: torch.device) -> torch.Generator:
+    """Flow noise (eps, tau) for one step: a function of (seed, step, rank) only."""
+    s = int(np.random.SeedSequence([seed, step, rank, 0xF10]).generate_state(1, dtype=np.uint64)[0]) >> 1
+    return torch.Generator(device=device).manual_seed(s)
+
+
+def make_batch(prep: Prepared, step: int, ctx: dist_.DistContext) -> dict[str, Any]:
+    r = prep.recipe
+    idx = batch_indices(r.seed, step, len(prep.dataset), r.batch_size, ctx.rank, ctx.world)
+    raw = prep.windows.batch(idx)
+    for k in prep.frame_keys:
+        raw[k] = torch.from_numpy(prep.dataset.arrays[k][idx])
+    if r.modality_dropout > 0:
+        keep = dropout_mask(r.seed, step, ctx.rank, len(idx), list(prep.model.config.modalities), r.modality_dropout)
+        for m, present in keep.items():
+            raw[f"observation.{m}.present"] = torch.from_numpy(present)
+    batch = prep.normalizer(raw)
+    return {k: v.to(ctx.device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def set_trainable(model, train_expert: bool, train_backbone: bool) -> list[torch.nn.Parameter]:
+    for p in model.parameters():
+        p.requires_grad_(True)
+    for p in model.expert_parameters():
+        p.requires_grad_(train_expert)
+    for p in model.backbone_parameters():
+        p.requires_grad_(train_backbone)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+# ---------------------------------------------------------------------------------------------
+def _run_config(prep: Prepared, step: int, stage: str) -> dict[str, Any]:
+    return {
+        "model": prep.model.config.to_dict(),
+        "processor": prep.normalizer.to_dict(),
+        "recipe": prep.recipe.to_dict(),
+        "data": {"root": str(prep.data_root.resolve()), "num_frames": len(prep.dataset),
+                 "num_episodes": len(prep.dataset.episodes), "fps": prep.dataset.fps,
+                 "robot_type": prep.dataset.robot_type},
+        "train": {"step": step, "stage": stage},
+    }
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop metric lines past ``step`` (written by the run that stopped after its checkpoint)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str | Path,
+          overrides: list[str] | Mapping[str, Any] | None = None, resume: bool = False,
+          max_steps: int | None = None, progress: bool = False,
+          on_log: Callable[[dict[str, Any]], None] | None = None) -> Path:
+    """Run a recipe; -> the run dir (its ``final/`` is the trained policy checkpoint).
+
+    resume:    continue RUN_DIR (``out``) from its latest checkpoint; recipe/data default to
+               the run's own; overrides still apply (e.g. a longer stage2.steps).
+    max_steps: stop after this global step with a checkpoint, as if killed (resume goes on).
+    """
+    out = Path(out)
+    state = None
+    if resume:
+        latest = ckpt.latest_checkpoint(out)
+        if latest is not None:
+            saved = json.loads((latest / ckpt.CONFIG).read_text())
+            state = ckpt.read_train_state(latest)
+        elif (out / RUN_FILE).exists():
+            saved = json.loads((out / RUN_FILE).read_text())
+        else:
+            raise RecipeError(f"--resume: {out} holds no run (no {RUN_FILE}, no checkpoints/step-*)")
+        rec = recipe_from_dict({k: v for k, v in saved["recipe"].items() if k != "name"}, name=saved["recipe"]["name"])
+        rec = apply_overrides(rec, overrides).validate()
+        data = data or saved["data"]["root"]
+    else:
+        if recipe is None or data is None:
+            raise RecipeError("train needs a recipe and --data (or --resume RUN_DIR)")
+        rec = load_recipe(recipe, overrides)
+        if (out / RUN_FILE).exists() or ckpt.list_checkpoints(out) or (out / "final").exists():
+            raise RecipeError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    ctx = dist_.setup(rec.device, rec.distributed.strategy, rec.distributed.backend)
+    try:
+        return _train(rec, data, out, ctx, state, max_steps, progress, on_log)
+    finally:
+        dist_.teardown(ctx)
+
+
+def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | None, max_steps: int | None,
+           progress: bool, on_log) -> Path:
+    prep = prepare(rec, data)  # every check; raises before anything is written
+    if rec.batch_size % ctx.world:
+        raise RecipeError(f"batch_size {rec.batch_size} is not divisible by the {ctx.world} processes")
+    model = prep.model
+    step = 0
+    if state is not None:
+        sd, _, _ = ckpt.read_checkpoint(out)
+        model.load_state_dict(sd, strict=True)
+        step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+    model.to(ctx.device).train()
+    stages = rec.stages(has_phy=model.predicts_futures)
+    total = sum(st.steps for _, st, _, _ in stages)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if not (out / RUN_FILE).exists():
+            tmp = out / f".{RUN_FILE}.tmp"
+            tmp.write_text(json.dumps(_run_config(prep, 0, stages[0][0]), indent=2, sort_keys=True) + "\n")
+            tmp.replace(out / RUN_FILE)
+        _truncate_metrics(out / METRICS, step)
+    dist_.barrier(ctx)
+    bar = _Progress(total, step, enabled=progress and ctx.is_main)
+    stop = total if max_steps is None else min(total, max_steps)
+    begin = 0
+    try:
+        for name, st, train_expert, use_act in stages:
+            end = begin + st.steps
+            if step >= end:
+                begin = end
+                continue
+            params = set_trainable(model, train_expert, not st.freeze_backbone)
+            if not params:
+                raise RecipeError(f"{name}: nothing to train (expert frozen, no streams, backbone frozen)")
+            wrapped = dist_.wrap(model, ctx)
+            params = [p for p in model.parameters() if p.requires_grad]
+            opt = torch.optim.AdamW(params, lr=st.lr, betas=tuple(rec.optimizer.betas),
+                                    weight_decay=rec.optimizer.weight_decay, eps=rec.optimizer.eps)
+            sched = torch.optim.lr_scheduler.LambdaLR(
+                opt, lambda s, st=st: lr_factor(s, st.warmup, st.steps, rec.optimizer.schedule))
+            if state is not None and state.get("stage") == name and step > begin:
+                dist_.load_optimizer_state(model, opt, state["optimizer"], ctx)
+                sched.load_state_dict(state["scheduler"])
+            bar.stage(name)
+            t_log, n_log = time.perf_counter(), 0
+            while step < min(end, stop):
+                batch = make_batch(prep, step, ctx)
+                gen = step_generator(rec.seed, step, ctx.rank, ctx.device)
+                terms = wrapped(batch, rec.lambda_phy, use_act, gen)
+                opt.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                if rec.optimizer.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, rec.optimizer.grad_clip)
+                opt.step()
+                sched.step()
+                step += 1
+                n_log += 1
+                at_end = step == end or step == stop
+                if step % rec.log_every == 0 or at_end:
+                    now = time.perf_counter()
+                    vals = dist_.mean_over_ranks({k: float(v.detach()) for k, v in terms.items()}, ctx)
+                    rec_ = {"step": step, "stage": name, **vals, "lr": sched.get_last_lr()[0],
+                            "steps_per_s": n_log / max(now - t_log, 1e-9), "time": time.time()}
+                    t_log, n_log = now, 0
+                    if ctx.is_main:
+                        with open(out / METRICS, "a") as f:
+                            f.write(json.dumps(rec_) + "\n")
+                        if on_log is not None:
+                            on_log(rec_)
+                    bar.update(step, rec_)
+                else:
+                    bar.update(step, None)
+                if step % rec.checkpoint_every == 0 or at_end:
+                    _save(prep, out, ctx, step, name, opt, sched)
+            begin = end
+            if step >= stop:
+                break
+        if step >= total and ctx.is_main:
+            sd, cfg, _ = ckpt.read_checkpoint(out)  # the last step checkpoint, without optimiser state
+            ckpt.write_checkpoint(out, "final", sd, cfg, None)
+        dist_.barrier(ctx)
+    finally:
+        bar.close()
+    return out
+
+
+def _save(prep: Prepared, out: Path, ctx, step: int, stage: str, opt, sched) -> None:
+    sd = dist_.full_state_dict(prep.model, ctx)  # collective under fsdp: every rank calls
+    opt_state = dist_.optimizer_state(prep.model, opt, ctx)
+    if ctx.is_main:
+        train_state = {"step": step, "stage": stage, "optimizer": opt_state, "scheduler": sched.state_dict(),
+                       "torch_rng": torch.get_rng_state()}
+        ckpt.write_checkpoint(out, f"step-{step:06d}", sd, _run_config(prep, step, stage), train_state)
+    dist_.barrier(ctx)
+
+
+class _Progress:
+    """rich progress bar: stage, step, loss terms, steps/s, ETA (rank 0, CLI only)."""
+
+    def __init__(self, total: int, start: int, enabled: bool):
+        self.enabled = enabled
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.p = Progress(TextColumn("[bold]{task.fields[stage]}"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("{task.fields[terms]}"), TextColumn("{task.fields[rate]}"),
+                          TimeRemainingColumn())
+        self.p.start()
+        self.task = self.p.add_task("train", total=total, completed=start, stage="", terms="", rate="")
+
+    def stage(self, name: str) -> None:
+        if self.enabled:
+            self.p.update(self.task, stage=name)
+
+    def update(self, step: int, rec: dict | None) -> None:
+        if not self.enabled:
+            return
+        fields = {}
+        if rec is not None:
+            fields["terms"] = " ".join(f"{k}={rec[k]:.4f}" for k in rec if k in ("loss", "act", "phy") or k.startswith("phy/"))
+            fields["rate"] = f"{rec['steps_per_s']:.1f} it/s"
+        self.p.update(self.task, completed=step, **fields)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.p.stop()

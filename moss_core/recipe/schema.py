@@ -1,0 +1,267 @@
+"""Recipes: the TOML files in recipes/ as typed dataclasses, with ``key=value`` overrides.
+
+A recipe fixes everything a run needs besides the data: expert and size, backbone,
+modalities, variant, the two stages (steps, lr, warmup, which groups freeze), optimiser,
+batch size, lambda_phy, seed, logging/checkpoint cadence.  Overrides use dotted keys and
+TOML values (``stage2.steps=500``, ``modalities=["torque"]``, ``one_stage=true``); an
+unknown key is an error naming it, the known keys and the closest match.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+VARIANTS = ("moss", "single_stream", "base")
+STRATEGIES = ("ddp", "fsdp")
+SCHEDULES = ("cosine", "constant")
+
+
+class RecipeError(ValueError):
+    """A recipe or override that cannot run; the message names the key and allowed values."""
+
+
+@dataclass
+class StageConfig:
+    """One training stage.  steps = optimiser steps; warmup = linear warmup steps, then cosine."""
+
+    steps: int = 1000
+    lr: float = 1e-4
+    warmup: int = 100
+    freeze_backbone: bool = True
+
+
+@dataclass
+class OptimizerConfig:
+    """AdamW(betas, weight_decay); ``schedule`` cosine-to-zero after warmup or constant."""
+
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 0.0
+    schedule: str = "cosine"
+    grad_clip: float = 1.0
+    eps: float = 1e-8
+
+
+@dataclass
+class DistributedConfig:
+    """Used when launched under torchrun (WORLD_SIZE > 1).  backend "auto": nccl on GPU, gloo on CPU."""
+
+    strategy: str = "ddp"
+    backend: str = "auto"
+
+
+@dataclass
+class Recipe:
+    name: str = "custom"
+    expert: str = "gr00t_n15"
+    size: str = "small"
+    backbone: str = "lowdim"
+    embodiment: str = "robosuite_panda"
+    modalities: list[str] = field(default_factory=lambda: ["tactile", "torque"])
+    variant: str = "moss"
+    future_prediction: bool = True
+    shared_tau: bool = True
+    one_stage: bool = False
+    stage1: StageConfig = field(default_factory=StageConfig)
+    stage2: StageConfig = field(default_factory=StageConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    batch_size: int = 32
+    lambda_phy: float = 0.1
+    modality_dropout: float = 0.0
+    seed: int = 0
+    checkpoint_every: int = 1000
+    log_every: int = 10
+    init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
+    device: str = "auto"  # "auto" | "cpu" | "cuda"
+    backbone_kwargs: dict[str, Any] = field(default_factory=dict)
+    expert_overrides: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+
+    # -- derived ---------------------------------------------------------------------------
+    def stages(self, has_phy: bool = True) -> list[tuple[str, StageConfig, bool, bool]]:
+        """[(name, config, train_expert, use_action_loss)] in order, after the switches.
+
+        two-stage:  ("stage1", stage1, expert frozen, L_phy), ("stage2", stage2, all, L)
+        one_stage:  ("joint", stage2 with steps = stage1.steps + stage2.steps, all, L)
+        base, or no L_phy to align on (future_prediction=False): stage 1 is skipped.
+        """
+        if self.one_stage:
+            joint = dataclasses.replace(self.stage2, steps=self.stage1.steps + self.stage2.steps)
+            return [("joint", joint, True, True)]
+        skip1 = self.variant == "base" or not has_phy or self.stage1.steps == 0
+        out = [] if skip1 else [("stage1", self.stage1, False, False)]
+        return out + [("stage2", self.stage2, True, True)]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["optimizer"]["betas"] = list(self.optimizer.betas)
+        return d
+
+    def validate(self) -> "Recipe":
+        if self.variant not in VARIANTS:
+            raise RecipeError(f"variant '{self.variant}' not in {', '.join(VARIANTS)}")
+        if self.distributed.strategy not in STRATEGIES:
+            raise RecipeError(f"distributed.strategy '{self.distributed.strategy}' not in {', '.join(STRATEGIES)}")
+        if self.optimizer.schedule not in SCHEDULES:
+            raise RecipeError(f"optimizer.schedule '{self.optimizer.schedule}' not in {', '.join(SCHEDULES)}")
+        if len(self.optimizer.betas) != 2:
+            raise RecipeError(f"optimizer.betas must be two numbers, got {self.optimizer.betas}")
+        for key, v in (("batch_size", self.batch_size), ("checkpoint_every", self.checkpoint_every),
+                       ("log_every", self.log_every)):
+            if v < 1:
+                raise RecipeError(f"{key} must be >= 1, got {v}")
+        for s in ("stage1", "stage2"):
+            st = getattr(self, s)
+            if st.steps < 0 or st.warmup < 0 or st.lr <= 0:
+                raise RecipeError(f"{s}: steps and warmup must be >= 0 and lr > 0, got {st}")
+        if not 0.0 <= self.modality_dropout < 1.0:
+            raise RecipeError(f"modality_dropout must be in [0, 1), got {self.modality_dropout}")
+        if self.variant == "base" and self.modalities:
+            self.modalities = []  # the base policy has no streams; the list is ignored
+        if self.variant != "base" and not self.modalities:
+            raise RecipeError(f"variant '{self.variant}' needs at least one modality (or use variant=\"base\")")
+        return self
+
+
+# ---------------------------------------------------------------------------------------------
+# from dicts / files, with type checks
+# ---------------------------------------------------------------------------------------------
+_SECTIONS = {"stage1": StageConfig, "stage2": StageConfig, "optimizer": OptimizerConfig,
+             "distributed": DistributedConfig}
+
+
+def known_keys() -> list[str]:
+    keys = []
+    for f in dataclasses.fields(Recipe):
+        if f.name in _SECTIONS:
+            keys.extend(f"{f.name}.{g.name}" for g in dataclasses.fields(_SECTIONS[f.name]))
+        else:
+            keys.append(f.name)
+    return keys
+
+
+def _unknown(key: str) -> RecipeError:
+    keys = known_keys()
+    close = difflib.get_close_matches(key, keys, n=1, cutoff=0.5)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return RecipeError(f"unknown recipe key '{key}'{hint}; known keys: {', '.join(keys)}")
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of the field's default; ints are accepted for floats."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise RecipeError(f"recipe key '{key}' must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int) and not isinstance(default, bool):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise RecipeError(f"recipe key '{key}' must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise RecipeError(f"recipe key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise RecipeError(f"recipe key '{key}' must be a string, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise RecipeError(f"recipe key '{key}' must be a list, got {value!r}")
+        return tuple(float(v) for v in value)
+    if isinstance(default, list):
+        if isinstance(value, str):  # modalities="tactile,torque"
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise RecipeError(f"recipe key '{key}' must be a list, got {value!r}")
+        return list(value)
+    if isinstance(default, dict):
+        if not isinstance(value, Mapping):
+            raise RecipeError(f"recipe key '{key}' must be a table, got {value!r}")
+        return dict(value)
+    return value
+
+
+def recipe_from_dict(data: Mapping[str, Any], name: str = "custom") -> Recipe:
+    recipe = Recipe(name=name)
+    apply_dict(recipe, data)
+    return recipe
+
+
+def apply_dict(recipe: Recipe, data: Mapping[str, Any], prefix: str = "") -> None:
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if not prefix and key in _SECTIONS:
+            if not isinstance(value, Mapping):
+                raise RecipeError(f"recipe key '{key}' must be a table ([{key}]), got {value!r}")
+            apply_dict(getattr(recipe, key), value, prefix=f"{key}.")
+            continue
+        target = recipe
+        if not hasattr(target, key) or key.startswith("_") or callable(getattr(type(target), key, None)):
+            raise _unknown(full)
+        setattr(target, key, _coerce(full, value, getattr(target, key)))
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``stage2.steps=500`` -> ("stage2.steps", 500); the value is read as TOML, else as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise RecipeError(f"override '{text}' is not KEY=VALUE (e.g. stage2.steps=500)")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # bare words: expert=pi0
+    return key, value
+
+
+def apply_overrides(recipe: Recipe, overrides: list[str] | Mapping[str, Any] | None) -> Recipe:
+    """Apply dotted-key overrides in place (validated afterwards by the caller)."""
+    items = overrides.items() if isinstance(overrides, Mapping) else [parse_override(o) for o in overrides or []]
+    for key, value in items:
+        head, _, tail = key.partition(".")
+        if tail:
+            if head not in _SECTIONS:
+                raise _unknown(key)
+            apply_dict(recipe, {head: {tail: value}})
+        else:
+            if key in _SECTIONS:
+                raise RecipeError(f"override '{key}' names a table; set one of its keys, e.g. {key}.steps=...")
+            apply_dict(recipe, {key: value})
+    return recipe
+
+
+def recipe_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("recipes").iterdir() if p.name.endswith(".toml"))
+
+
+def load_recipe(name_or_path: str | Path | Recipe, overrides: list[str] | Mapping[str, Any] | None = None) -> Recipe:
+    """A shipped recipe by name (recipes/<name>.toml) or a TOML path, with overrides applied."""
+    if isinstance(name_or_path, Recipe):
+        recipe = copy.deepcopy(name_or_path)
+    else:
+        text_path = str(name_or_path)
+        path = Path(text_path)
+        if text_path.endswith(".toml") or path.is_file():
+            if not path.is_file():
+                raise RecipeError(f"recipe file {path} does not exist")
+            data, name = tomllib.loads(path.read_text()), path.stem
+        else:
+            names = recipe_names()
+            if text_path not in names:
+                close = difflib.get_close_matches(text_path, names, n=1)
+                hint = f" (did you mean '{close[0]}'?)" if close else ""
+                raise RecipeError(f"unknown recipe '{text_path}'{hint}; shipped recipes: {', '.join(names)}")
+            data = tomllib.loads(resources.files("recipes").joinpath(f"{text_path}.toml").read_text())
+            name = text_path
+        recipe = recipe_from_dict({k: v for k, v in data.items() if k != "name"}, name=data.get("name", name))
+    apply_overrides(recipe, overrides)
+    return recipe.validate()
