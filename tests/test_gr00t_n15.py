@@ -4,6 +4,7 @@ safetensors checkpoint, loaded, and compared output for output."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -156,7 +157,8 @@ def test_sample_time_is_shifted_beta():
     # s ~ Beta(1.5, 1): E[s] = 0.6, so E[tau] = (0.999 - 0.6) / 0.999; P(s < 0.5) = 0.5^1.5
     assert abs(tau.mean().item() - (0.999 - 0.6) / 0.999) < 0.01
     assert abs((tau > (0.999 - 0.5) / 0.999).float().mean().item() - 0.5**1.5) < 0.01
-    assert torch.equal(expert.sample_time(5, torch.Generator().manual_seed(3)), expert.sample_time(5, torch.Generator().manual_seed(3)))
+    draw = lambda: expert.sample_time(5, torch.Generator().manual_seed(3))  # noqa: E731
+    assert torch.equal(draw(), draw())
 
 
 def test_round_trip_is_bit_identical(loaded, tmp_path):
@@ -214,11 +216,11 @@ def test_padded_features_are_masked(loaded):
         base = expert.velocity(obs, noisy, tau)
         masked = expert.velocity(Observation(padded, mask, obs.state, emb), noisy, tau)
         torch.testing.assert_close(masked, base, atol=1e-5, rtol=1e-5)
-        expert.config = type(expert.config)(**{**expert.config.__dict__, "mask_vl_padding": False})
+        expert.config = dataclasses.replace(expert.config, mask_vl_padding=False)
         try:
             unmasked = expert.velocity(Observation(padded, mask, obs.state, emb), noisy, tau)
         finally:
-            expert.config = type(expert.config)(**{**expert.config.__dict__, "mask_vl_padding": True})
+            expert.config = dataclasses.replace(expert.config, mask_vl_padding=True)
     assert (unmasked - base).abs().max() > 1e-3
 
 
@@ -260,7 +262,8 @@ def test_mirror_matches_architecture_and_trains():
     assert expert.model.transformer_blocks[1].attn1.to_k.weight.grad.abs().sum() > 0
     # an absent stream is masked out: the action velocity equals the bare expert's
     with torch.no_grad():
-        t_off = stream.embed(ctx, torch.randn(2, 16, 30), tau, past=torch.randn(2, 16, expert.width), present=torch.zeros(2, dtype=torch.bool))
+        absent = torch.zeros(2, dtype=torch.bool)
+        t_off = stream.embed(ctx, torch.randn(2, 16, 30), tau, past=torch.randn(2, 16, expert.width), present=absent)
         off = run_mixture([action, stream], [t_act, t_off])
         bare = action.readout(run_mixture([action], [t_act]).hidden[0], t_act)
         torch.testing.assert_close(action.readout(off.hidden[0], t_act), bare, atol=1e-5, rtol=1e-5)

@@ -59,7 +59,9 @@ CONFIG_FIELDS = {
     "noise_s": "noise_s",
     "num_timestep_buckets": "num_timestep_buckets",
 }
-DIT_FIELDS = {"num_layers": "num_layers", "num_attention_heads": "num_heads", "attention_head_dim": "head_dim", "dropout": "dropout"}
+DIT_FIELDS = {
+    "num_layers": "num_layers", "num_attention_heads": "num_heads", "attention_head_dim": "head_dim", "dropout": "dropout"
+}
 VL_FIELDS = {"num_layers": "vl_layers", "num_attention_heads": "vl_heads", "attention_head_dim": "vl_head_dim"}
 
 
@@ -152,7 +154,8 @@ def config_from_action_head_cfg(cfg: dict, base: GR00TConfig) -> GR00TConfig:
     cfg_out = dataclasses.replace(base, **values)
     checks = (
         ("input_embedding_dim", cfg.get("input_embedding_dim"), cfg_out.width, "num_attention_heads x attention_head_dim"),
-        ("diffusion_model_cfg.cross_attention_dim", dit.get("cross_attention_dim"), cfg_out.cond_dim, "backbone_embedding_dim"),
+        ("diffusion_model_cfg.cross_attention_dim", dit.get("cross_attention_dim"), cfg_out.cond_dim,
+         "backbone_embedding_dim"),
         ("diffusion_model_cfg.output_dim", dit.get("output_dim"), cfg_out.hidden_size, "hidden_size"),
     )
     for name, got, want, what in checks:
@@ -176,7 +179,9 @@ def config_to_action_head_cfg(c: GR00TConfig) -> dict:
     return out
 
 
-def infer_config(shapes: dict[str, tuple[int, ...]], head_dim: int = 48, vl_head_dim: int = 64, base: GR00TConfig | None = None) -> GR00TConfig:
+def infer_config(
+    shapes: dict[str, tuple[int, ...]], head_dim: int = 48, vl_head_dim: int = 64, base: GR00TConfig | None = None
+) -> GR00TConfig:
     """Shapes of the action-head tensors (keys without ``action_head.``) -> config.
 
     Needs head_dim / vl_head_dim to split widths into heads (not visible in shapes);
@@ -298,7 +303,9 @@ def load_gr00t_n15(
         )
     for k, s in expected.items():
         if shapes[k] != s:
-            raise CheckpointError(f"tensor {HEAD}{k}: checkpoint shape {list(shapes[k])}, gr00t_n15 ({source} config) expects {list(s)}")
+            raise CheckpointError(
+                f"tensor {HEAD}{k}: checkpoint shape {list(shapes[k])}, gr00t_n15 ({source} config) expects {list(s)}"
+            )
     unused = sorted(set(shapes) - set(expected))
     skipped += [head.pop(k) for k in unused]
 
@@ -331,7 +338,9 @@ def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
         )
 
 
-def gr00t_from_checkpoint(path: str | os.PathLike, dtype: torch.dtype | None = None, **kwargs: Any) -> tuple[GR00T_N15, LoadReport]:
+def gr00t_from_checkpoint(
+    path: str | os.PathLike, dtype: torch.dtype | None = None, **kwargs: Any
+) -> tuple[GR00T_N15, LoadReport]:
     """Build a GR00T_N15 from a checkpoint (in the checkpoint's dtype unless ``dtype``)."""
     cfg, state, report = load_gr00t_n15(path, **kwargs)
     with torch.device("meta"):
@@ -390,7 +399,8 @@ def save_gr00t_n15(
             _atomic(folder / name, lambda t, s=shard: save_file(s, t, metadata=meta))
             weight_map.update({k: name for k in shard})
             written.append(folder / name)
-        index = {"metadata": {"total_size": sum(v.numel() * v.element_size() for v in tensors.values())}, "weight_map": weight_map}
+        total = sum(v.numel() * v.element_size() for v in tensors.values())
+        index = {"metadata": {"total_size": total}, "weight_map": weight_map}
         _atomic(folder / INDEX, lambda t: Path(t).write_text(json.dumps(index, indent=2)))
         written.append(folder / INDEX)
     config = {"model_type": "gr00t_n1_5", "action_horizon": expert.config.horizon, "action_dim": expert.config.action_dim,

@@ -123,7 +123,9 @@ class AdaLayerNorm(nn.Module):
 class Attention(nn.Module):
     """diffusers Attention with separate to_q / to_k / to_v and to_out = [Linear, Dropout]."""
 
-    def __init__(self, dim: int, heads: int, head_dim: int, kv_dim: int | None = None, dropout: float = 0.0, bias: bool = True):
+    def __init__(
+        self, dim: int, heads: int, head_dim: int, kv_dim: int | None = None, dropout: float = 0.0, bias: bool = True
+    ):
         super().__init__()
         self.heads, self.head_dim = heads, head_dim
         inner = heads * head_dim
@@ -166,7 +168,9 @@ class FeedForward(nn.Module):
 
     def __init__(self, dim: int, dropout: float = 0.0, mult: int = 4):
         super().__init__()
-        self.net = nn.ModuleList([GELUTanh(dim, mult * dim), nn.Dropout(dropout), nn.Linear(mult * dim, dim), nn.Dropout(dropout)])
+        self.net = nn.ModuleList(
+            [GELUTanh(dim, mult * dim), nn.Dropout(dropout), nn.Linear(mult * dim, dim), nn.Dropout(dropout)]
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in self.net:
@@ -290,7 +294,9 @@ class DiT(nn.Module):
         self.timestep_encoder = TimestepEncoder(dim)
         self.transformer_blocks = nn.ModuleList(
             [
-                DiTSelfBlock(dim, heads, head_dim, dropout) if i % 2 == 1 else DiTCrossBlock(dim, heads, head_dim, cross_dim, dropout)
+                DiTSelfBlock(dim, heads, head_dim, dropout)
+                if i % 2 == 1
+                else DiTCrossBlock(dim, heads, head_dim, cross_dim, dropout)
                 for i in range(num_layers)
             ]
         )

@@ -182,7 +182,7 @@ class GR00TActionMember(Member):
 
     def __init__(self, expert: "GR00T_N15"):
         super().__init__()
-        self.config = expert.config
+        self.__dict__["_expert"] = expert  # plain reference: no module cycle, config stays live
         self.dit = expert.model
         self.state_encoder = expert.state_encoder
         self.action_encoder = expert.action_encoder
@@ -191,10 +191,16 @@ class GR00TActionMember(Member):
         self.position_embedding = expert.position_embedding
 
     @property
+    def config(self) -> GR00TConfig:
+        return self.__dict__["_expert"].config
+
+    @property
     def blocks(self) -> nn.ModuleList:  # type: ignore[override]
         return self.dit.transformer_blocks
 
-    def embed(self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None, **_: Any) -> MemberTokens:
+    def embed(
+        self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None, **_: Any
+    ) -> MemberTokens:
         """noisy actions A^tau [B, H, A], tau [B] -> sa_embs [B, 1 + F (+ Te) + H, D].
 
         extra [B, Te, D]: tokens inserted between the future tokens and the action tokens
@@ -334,7 +340,7 @@ class GR00T_N15(ActionExpert):
         if state.shape[-1] != c.state_dim:
             raise ValueError(f"gr00t_n15: state has width {state.shape[-1]}, expert state_dim is {c.state_dim} (pad it)")
         ids = obs.embodiment_id.long()
-        if ids.min() < 0 or ids.max() >= c.num_embodiments:
+        if not ids.is_meta and (ids.min() < 0 or ids.max() >= c.num_embodiments):  # meta: sizing only
             raise ValueError(f"gr00t_n15: embodiment_id {ids.tolist()} outside 0..{c.num_embodiments - 1}")
         mask = obs.feature_mask.to(torch.bool) if (c.mask_vl_padding and obs.feature_mask is not None) else None
         if self.vlln is not None:
@@ -363,7 +369,9 @@ class GR00T_N15(ActionExpert):
         return (c.noise_s - s) / c.noise_s
 
     # -- bare-expert conveniences -----------------------------------------------------------
-    def loss(self, obs: Observation, actions: Tensor, noise: Tensor, tau: Tensor, action_mask: Tensor | None = None) -> Tensor:
+    def loss(
+        self, obs: Observation, actions: Tensor, noise: Tensor, tau: Tensor, action_mask: Tensor | None = None
+    ) -> Tensor:
         """L_act = masked MSE(v_psi(A^tau), A - eps), as GR00T's forward.  actions/noise [B, H, A]."""
         noisy = self.flow.interpolate(actions, noise, tau)
         return flow_loss(self.velocity(obs, noisy, tau), self.flow.target(actions, noise), action_mask)
