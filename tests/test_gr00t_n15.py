@@ -280,3 +280,19 @@ def test_extra_tokens_sit_between_future_and_action_tokens():
     assert with_extra.x.shape[1] == 1 + 32 + 7 + 16
     assert torch.equal(with_extra.x[:, 33:40], extra)
     assert torch.equal(with_extra.x[:, :33], plain.x[:, :33]) and torch.equal(with_extra.x[:, 40:], plain.x[:, 33:])
+
+
+def test_mirror_past_only_pass():
+    """No-future-prediction ablation: past tokens only, AdaLN at the clean time tau = 1."""
+    expert = GR00T_N15.from_size("small").eval()
+    stream = expert.mirror(dim=6).eval()
+    obs = Observation(torch.randn(2, 5, 64), torch.ones(2, 5, dtype=torch.bool), torch.randn(2, 64), torch.tensor([0, 1]))
+    ctx, past = expert.observe(obs), torch.randn(2, 16, expert.width)
+    tokens = stream.embed(ctx, None, None, past=past)
+    assert torch.equal(tokens.x, past) and tokens.cond.readout_len == 0
+    clean = stream.embed(ctx, None, torch.ones(2), past=past)
+    assert torch.equal(tokens.cond.temb, clean.cond.temb)
+    with pytest.raises(ValueError, match="no future tokens"):
+        stream.readout(past, tokens)
+    with pytest.raises(ValueError, match="needs its flow time"):
+        stream.embed(ctx, torch.randn(2, 16, 6), None, past=past)

@@ -248,6 +248,9 @@ class GR00TPhysicalMember(PhysicalMember):
     def blocks(self) -> nn.ModuleList:  # type: ignore[override]
         return self.model.transformer_blocks
 
+    #: tau at which a sample is clean (GR00T: 1), the AdaLN time of a past-only pass
+    flow_clean_time = CLEAN_AT_ONE.clean_time
+
     @property
     def width(self) -> int:
         return self.config.width
@@ -263,27 +266,42 @@ class GR00TPhysicalMember(PhysicalMember):
     ) -> MemberTokens:
         """noisy future m^tau_{t+1:t+H} [B, H, d], tau [B], past tokens [B, Tp, D] (no noise)
         -> [past, future tokens] [B, Tp + H, D].  present [B] bool: False masks the whole
-        stream out of the joint attention (absent or failed sensor)."""
-        if noisy is None or tau is None:
-            raise ValueError("gr00t_n15 physical member needs the noisy future [B, H, d] and tau [B]")
-        if noisy.shape[-1] != self.dim:
-            raise ValueError(f"physical stream built for {self.dim} channels got a future window of {noisy.shape[-1]}")
-        B, H = noisy.shape[:2]
-        if H > self.config.horizon:
-            raise ValueError(f"future window of {H} steps exceeds the stream's horizon {self.config.horizon}")
-        t_disc = discretise(tau.expand(B) if tau.dim() == 0 else tau, self.config.num_timestep_buckets)
-        future = self.future_encoder(noisy, t_disc) + self.position_embedding.weight[:H][None]
-        x = future if past is None else torch.cat([past, future], dim=1)
+        stream out of the joint attention (absent or failed sensor).
+
+        noisy=None (the no-future-prediction ablation): past tokens only; the AdaLN time is
+        tau when given, else the clean time tau = 1."""
+        cfg = self.config
+        if noisy is None and past is None:
+            raise ValueError("gr00t_n15 physical member needs past tokens [B, Tp, D], a noisy future [B, H, d], or both")
+        if past is not None and (past.dim() != 3 or past.shape[-1] != cfg.width):
+            raise ValueError(f"gr00t_n15 stream past tokens must be [B, Tp, D={cfg.width}], got {list(past.shape)}")
+        B = (noisy if noisy is not None else past).shape[0]
+        if tau is None:
+            if noisy is not None:
+                raise ValueError("a gr00t_n15 stream's noisy future window needs its flow time tau [B]")
+            tau = torch.full((B,), self.flow_clean_time, device=past.device)
+        t_disc = discretise(tau.expand(B) if tau.dim() == 0 else tau, cfg.num_timestep_buckets)
+        parts, H = ([] if past is None else [past]), 0
+        if noisy is not None:
+            if noisy.shape[-1] != self.dim:
+                raise ValueError(f"physical stream built for {self.dim} channels got a future window of {noisy.shape[-1]}")
+            H = noisy.shape[1]
+            if H > cfg.horizon:
+                raise ValueError(f"future window of {H} steps exceeds the stream's horizon {cfg.horizon}")
+            parts.append(self.future_encoder(noisy, t_disc) + self.position_embedding.weight[:H][None])
+        x = torch.cat(parts, dim=1)
         T = x.shape[1]
         valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
         if present is not None:
-            valid = valid & present.to(torch.bool)[:, None]
+            valid = valid & present.to(torch.bool).reshape(B, 1)
         cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
         return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
         """Final hidden [B, T, D] -> the future tokens after the output AdaLN [B, H, D]."""
         c: DiTCond = tokens.cond
+        if c.readout_len == 0:
+            raise ValueError("this gr00t_n15 stream pass had no future tokens to read out (embedded with noisy=None)")
         return self.model.output(x[:, -c.readout_len:], c.temb)
 
 
