@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 GROUPS = ("modalities", "embodiments", "experts", "backbones")
+SINGULAR = {"modalities": "modality", "embodiments": "embodiment", "experts": "expert", "backbones": "backbone"}
 
 
 class RegistryError(Exception):
@@ -37,7 +38,7 @@ class UnknownGroupError(RegistryError):
 class UnknownNameError(RegistryError, KeyError):
     def __init__(self, group: str, name: str, known: list[str], failed: dict[str, str] | None = None):
         self.group, self.name, self.known = group, name, known
-        singular = group[:-1]
+        singular = SINGULAR[group]
         msg = f"unknown {singular} '{name}'; known {group}: {', '.join(sorted(known)) or '(none)'}"
         close = difflib.get_close_matches(name, known, n=1)
         if close:
@@ -54,7 +55,7 @@ class DuplicateNameError(RegistryError):
     def __init__(self, group: str, name: str, packages: list[str]):
         self.group, self.name, self.packages = group, name, packages
         super().__init__(
-            f"{group[:-1]} '{name}' is registered by more than one package: {' and '.join(packages)}; "
+            f"{SINGULAR[group]} '{name}' is registered by more than one package: {' and '.join(packages)}; "
             "uninstall one or rename its entry point"
         )
 

@@ -61,7 +61,7 @@ def list_cmd(
     group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones (default: all)"),
 ) -> None:
     """Show every registered modality, embodiment, expert and backbone, and the package it came from."""
-    from moss_core.registry import GROUPS, REGISTRY, UnknownGroupError
+    from moss_core.registry import GROUPS, REGISTRY, SINGULAR, UnknownGroupError
 
     with handled():
         if group is not None and group not in GROUPS:
@@ -77,7 +77,7 @@ def list_cmd(
             failures += REGISTRY.failures(g)
         if failures:
             for f in failures:
-                console.print(f"[red]error:[/] {f.group[:-1]} '{f.name}' from package {f.package} failed to load: {f.error}")
+                console.print(f"[red]error:[/] {SINGULAR[f.group]} '{f.name}' from package {f.package} failed to load: {f.error}")
             raise typer.Exit(1)
 
 

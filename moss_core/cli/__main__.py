@@ -1,0 +1,3 @@
+from moss_core.cli.app import main
+
+main()

@@ -1,0 +1,163 @@
+"""The `moss` command end to end, and third-party plugin packages built and installed for real.
+
+Each plugin package is a throwaway project in tmp_path with an entry point, installed with
+pip (no network, no build isolation) into its own target folder that the `moss` subprocess
+sees through PYTHONPATH, so nothing leaks into the interpreter running the tests.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+MOSS = [sys.executable, "-m", "moss_core.cli"]
+
+
+def run_moss(*args, pythonpath: Path | None = None, timeout=600):
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(pythonpath), env.get("PYTHONPATH", "")])
+    return subprocess.run(MOSS + list(args), capture_output=True, text=True, env=env, timeout=timeout)
+
+
+def make_plugin(root: Path, dist: str, module: str, entry_points: dict[str, dict[str, str]], source: str) -> Path:
+    pkg = root / dist
+    (pkg / module).mkdir(parents=True)
+    (pkg / module / "__init__.py").write_text(textwrap.dedent(source))
+    eps = "\n".join(
+        f'[project.entry-points."{group}"]\n' + "\n".join(f'{k} = "{v}"' for k, v in items.items())
+        for group, items in entry_points.items()
+    )
+    (pkg / "pyproject.toml").write_text(textwrap.dedent(f"""\
+        [build-system]
+        requires = ["setuptools"]
+        build-backend = "setuptools.build_meta"
+        [project]
+        name = "{dist}"
+        version = "0.0.1"
+        [tool.setuptools]
+        packages = ["{module}"]
+        """) + eps + "\n")
+    return pkg
+
+
+def install(pkgs: list[Path], target: Path) -> Path:
+    for pkg in pkgs:
+        subprocess.run(
+            [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index",
+             "--target", str(target), str(pkg)],
+            check=True, capture_output=True, timeout=300,
+        )
+    return target
+
+
+GOOD = """
+from moss_core import EmbodimentSpec, ModalitySpec
+
+proximity = ModalitySpec(name="proximity", dim=4)
+
+proxbot = EmbodimentSpec.from_dict({
+    "name": "proxbot",
+    "action": {"dim": 7},
+    "state": {"dim": 7},
+    "sensors": {"proximity": {"dim": 4}, "torque": {"dim": 7}},
+})
+"""
+
+
+@pytest.fixture(scope="module")
+def plugins(tmp_path_factory):
+    root = tmp_path_factory.mktemp("plugins")
+    good = make_plugin(root, "moss-proximity", "moss_proximity",
+                       {"moss.modalities": {"proximity": "moss_proximity:proximity"},
+                        "moss.embodiments": {"proxbot": "moss_proximity:proxbot"}}, GOOD)
+    broken = make_plugin(root, "moss-broken", "moss_broken",
+                         {"moss.modalities": {"sonar": "moss_broken:sonar"}},
+                         "raise RuntimeError('sonar driver missing')\n")
+    dup = make_plugin(root, "moss-dup", "moss_dup", {"moss.modalities": {"proximity": "moss_dup:proximity"}},
+                      "from moss_core import ModalitySpec\nproximity = ModalitySpec(name='proximity', dim=4)\n")
+    return {
+        "good": install([good], root / "site_good"),
+        "broken": install([good, broken], root / "site_broken"),
+        "dup": install([good, dup], root / "site_dup"),
+    }
+
+
+def test_third_party_modality_and_embodiment_are_listed_and_built(plugins):
+    r = run_moss("list", "modalities", pythonpath=plugins["good"])
+    assert r.returncode == 0, r.stderr
+    assert "proximity" in r.stdout and "moss-proximity" in r.stdout and "tactile" in r.stdout
+    r = run_moss("build", "--embodiment", "proxbot", "--modalities", "proximity,torque", pythonpath=plugins["good"])
+    assert r.returncode == 0, r.stderr
+    assert "stream: proximity (d=4)" in r.stdout and "stream: torque (d=7)" in r.stdout
+
+
+def test_plugin_that_raises_on_import_is_reported_and_isolated(plugins):
+    r = run_moss("list", "modalities", pythonpath=plugins["broken"])
+    assert r.returncode != 0
+    assert "proximity" in r.stdout  # the others still load
+    assert "modality 'sonar' from package moss-broken failed to load: RuntimeError: sonar driver missing" in r.stdout
+    r = run_moss("build", "--embodiment", "proxbot", "--modalities", "proximity", pythonpath=plugins["broken"])
+    assert r.returncode == 0, r.stderr
+    r = run_moss("build", "--embodiment", "proxbot", "--modalities", "sonar", pythonpath=plugins["broken"])
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "sonar driver missing" in r.stderr
+
+
+def test_two_packages_claiming_one_name_is_a_clear_error(plugins):
+    r = run_moss("list", "modalities", pythonpath=plugins["dup"])
+    assert r.returncode == 2
+    line = r.stderr.strip()
+    assert line.count("\n") == 0
+    assert "modality 'proximity' is registered by more than one package" in line
+    assert "moss-dup" in line and "moss-proximity" in line
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["build", "--modalities", "tactil"], "unknown modality 'tactil'; known modalities: force, tactile, torque, wrench (did you mean 'tactile'?)"),
+        (["build", "--embodiment", "frank"], "did you mean 'franka'?"),
+        (["build", "--expert", "groot"], "unknown expert 'groot'"),
+        (["build", "--embodiment", "franka", "--modalities", "force"], "embodiment 'franka' has no sensor for modality 'force'"),
+        (["build", "--size", "huge"], "expert 'gr00t_n15' has no size 'huge'; sizes: "),
+        (["list", "plugins"], "unknown registry group 'plugins'"),
+    ],
+)
+def test_bad_input_is_one_line_and_nonzero(args, needle):
+    r = run_moss(*args)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert needle in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+
+
+def test_dim_mismatch_names_both_numbers(tmp_path):
+    emb = tmp_path / "bot.toml"
+    emb.write_text('name = "bot"\n[action]\ndim = 7\n[state]\ndim = 7\n[sensors.tactile]\ndim = 20\n')
+    r = run_moss("build", "--embodiment", str(emb), "--modalities", "tactile")
+    assert r.returncode == 2
+    assert "sensor has dim 20, modality spec declares dim 30" in r.stderr
+
+
+def test_build_out_writes_loadable_model(tmp_path):
+    r = run_moss("build", "--embodiment", "franka", "--modalities", "tactile,torque", "--out", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    from safetensors import safe_open
+
+    from moss_core.model import MossModel
+
+    with safe_open(str(tmp_path / "m" / "model.safetensors"), "pt") as f:
+        keys = list(f.keys())
+    assert any(k.startswith("expert.") for k in keys)
+    assert any(k.startswith("streams.tactile.") for k in keys) and any(k.startswith("streams.torque.") for k in keys)
+    model = MossModel.from_pretrained(tmp_path / "m")
+    assert model.config.embodiment == "franka" and model.config.modalities == ("tactile", "torque")
+
+
+@pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
+def test_full_size_builds_for_both_experts(expert):
+    r = run_moss("build", "--embodiment", "franka", "--modalities", "tactile,torque", "--size", "full", "--expert", expert)
+    assert r.returncode == 0, r.stderr
+    assert "stream: tactile (d=30)" in r.stdout and "total" in r.stdout
