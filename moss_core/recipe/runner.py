@@ -204,12 +204,15 @@ def _truncate_metrics(path: Path, step: int) -> None:
 def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str | Path,
           overrides: list[str] | Mapping[str, Any] | None = None, resume: bool = False,
           max_steps: int | None = None, progress: bool = False,
-          on_log: Callable[[dict[str, Any]], None] | None = None) -> Path:
+          on_log: Callable[[dict[str, Any]], None] | None = None,
+          on_end: Callable[[torch.nn.Module], None] | None = None) -> Path:
     """Run a recipe; -> the run dir (its ``final/`` is the trained policy checkpoint).
 
     resume:    continue RUN_DIR (``out``) from its latest checkpoint; recipe/data default to
                the run's own; overrides still apply (e.g. a longer stage2.steps).
     max_steps: stop after this global step with a checkpoint, as if killed (resume goes on).
+    on_log:    called on rank 0 with each metrics record;  on_end: called on every rank with
+               the trained model (before the process group closes).
     """
     out = Path(out)
     state = None
@@ -233,13 +236,13 @@ def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str 
             raise RecipeError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     ctx = dist_.setup(rec.device, rec.distributed.strategy, rec.distributed.backend)
     try:
-        return _train(rec, data, out, ctx, state, max_steps, progress, on_log)
+        return _train(rec, data, out, ctx, state, max_steps, progress, on_log, on_end)
     finally:
         dist_.teardown(ctx)
 
 
 def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | None, max_steps: int | None,
-           progress: bool, on_log) -> Path:
+           progress: bool, on_log, on_end) -> Path:
     prep = prepare(rec, data)  # every check; raises before anything is written
     if rec.batch_size % ctx.world:
         raise RecipeError(f"batch_size {rec.batch_size} is not divisible by the {ctx.world} processes")
@@ -320,6 +323,8 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
             sd, cfg, _ = ckpt.read_checkpoint(out)  # the last step checkpoint, without optimiser state
             ckpt.write_checkpoint(out, "final", sd, cfg, None)
         dist_.barrier(ctx)
+        if on_end is not None:
+            on_end(model)
     finally:
         bar.close()
     return out

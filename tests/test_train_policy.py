@@ -1,0 +1,78 @@
+"""MossPolicy from a run: its own past-window buffers equal the training windows frame by frame,
+outputs are the model's samples un-normalised with the checkpoint's stats, dead sensors are masked."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from moss_core.data.lerobot import LeRobotDataset
+from moss_core.data.synthetic import write_synthetic
+from moss_core.data.windows import WindowedDataset
+from moss_core.policy import MossPolicy
+from moss_core.recipe import train
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("p")
+    data = write_synthetic(root / "syn", modalities=("tactile", "torque"), episodes=2, length=12)
+    out = train("sim_pi0_small", data, root / "run", ["expert_overrides={horizon = 4}", "batch_size=4",
+                                                         "stage1.steps=2", "stage2.steps=2", "checkpoint_every=100"])
+    return data, out
+
+
+def obs_at(ds, row):
+    obs = {k: ds.arrays[k][row] for k in ("observation.state", "observation.tactile", "observation.torque",
+                                          "observation.environment_state")}
+    obs["task"] = ds.task(row)
+    return obs
+
+
+def test_policy_windows_match_training_windows(run):
+    data, out = run
+    policy = MossPolicy.from_checkpoint(out)
+    assert policy.source == out / "final"
+    ds = LeRobotDataset(data)
+    wd = WindowedDataset(ds, horizon=policy.horizon, modalities=["tactile", "torque"], use_env=True)
+    for episode in (0, 1):
+        policy.reset()
+        lo, hi = ds.episode_bounds()[episode]
+        for row in range(lo, hi):
+            got = policy.build_batch(obs_at(ds, row))
+            want = policy.normalizer(wd.batch(np.array([row])))
+            for m in ("tactile", "torque"):
+                for key in (f"observation.{m}.past", f"observation.{m}.past_is_pad"):
+                    assert torch.equal(got[key], want[key]), (key, row)
+            torch.testing.assert_close(got["observation.state"], want["observation.state"])
+            assert got["task"] == want["task"]
+
+
+def test_predict_action_unnormalises_model_samples(run):
+    _, out = run
+    policy = MossPolicy.from_checkpoint(out, capture=True)
+    ds = LeRobotDataset(run[0])
+    obs = obs_at(ds, 3)
+    res = policy.predict_action(obs)
+    H = policy.horizon
+    assert res.actions.shape == (H, 7) and res.actions.dtype == np.float32
+    assert {m: f.shape for m, f in res.futures.items()} == {"tactile": (H, 30), "torque": (H, 7)}
+    assert res.members[-2:] == ["tactile", "torque"]
+    L, N, M, M2 = res.attention.shape
+    assert M == M2 == len(res.members)
+    # the same sample by hand: normalised batch -> model.sample -> un-normalise
+    policy.reset()
+    batch = policy.build_batch(obs)
+    g = torch.Generator().manual_seed(policy.seed)
+    s = policy.model.sample(batch, generator=g)
+    want = policy.normalizer.unnormalize_key("action", s.actions)[0].numpy()
+    np.testing.assert_allclose(res.actions, want, rtol=1e-5, atol=1e-5)
+    # a dead sensor is masked out: its stream receives no attention mass from the action tokens
+    policy.reset()
+    dead = policy.predict_action({k: v for k, v in obs.items() if k != "observation.torque"}, dead=("torque",))
+    assert dead.attention[:, :, res.members.index("action"), res.members.index("torque")].max() == 0
+    with pytest.raises(KeyError, match="no 'observation.torque'; pass dead"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "observation.torque"})

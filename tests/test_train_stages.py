@@ -1,0 +1,117 @@
+"""Runner: stage 1 leaves the expert bit-identical, base / one-stage / init_from switches, bad input
+stops before anything is written."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from moss_core.data.lerobot import DatasetError, LeRobotWriter
+from moss_core.data.synthetic import write_synthetic
+from moss_core.recipe import train
+from moss_core.recipe.runner import prepare
+from moss_core.recipe.schema import RecipeError, load_recipe
+
+torch.set_num_threads(1)  # 2 shared cores: one thread per process is several times faster
+TINY = ["expert_overrides={horizon = 4}", "batch_size=4", "log_every=1", "checkpoint_every=100"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("syn"), modalities=("tactile", "torque"), episodes=3, length=20)
+
+
+def weights(run, name):
+    return load_file(str(run / "checkpoints" / name / "model.safetensors"))
+
+
+def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path):
+    torch.manual_seed(0)
+    init = prepare(load_recipe("sim_pi0_small", TINY), data).model.state_dict()
+    run = train("sim_pi0_small", data, tmp_path / "run", TINY + ["stage1.steps=3", "stage2.steps=2"])
+    s1, s2 = weights(run, "step-000003"), weights(run, "step-000005")
+    expert = [k for k in init if k.startswith("expert.")]
+    streams = [k for k in init if k.startswith("streams.")]
+    assert expert and streams
+    assert all(torch.equal(s1[k], init[k]) for k in expert)  # bit-identical after stage 1
+    assert all(torch.equal(s1[k], init[k]) for k in init if k.startswith("backbone."))  # freeze_backbone
+    assert sum(not torch.equal(s1[k], init[k]) for k in streams) > len(streams) // 2
+    assert any(not torch.equal(s2[k], s1[k]) for k in expert)  # stage 2 fine-tunes the expert
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["stage"] for m in lines] == ["stage1"] * 3 + ["stage2"] * 2
+    assert all(m["loss"] == pytest.approx(m["phy"]) for m in lines[:3])  # stage 1 optimises L_phy only
+    assert all(m["loss"] == pytest.approx(m["act"] + 0.1 * m["phy"], rel=1e-5) for m in lines[3:])
+    final = load_file(str(run / "final" / "model.safetensors"))
+    assert all(torch.equal(final[k], s2[k]) for k in s2)
+
+
+def test_base_then_init_from_loads_expert_and_backbone_only(data, tmp_path):
+    base = train("sim_pi0_small", data, tmp_path / "base", TINY + ["variant=base", "stage1.steps=5", "stage2.steps=2"])
+    lines = [json.loads(x) for x in (base / "metrics.jsonl").read_text().splitlines()]
+    assert [m["stage"] for m in lines] == ["stage2"] * 2 and all(m["phy"] == 0 for m in lines)  # stage 1 skipped
+    b = load_file(str(base / "final" / "model.safetensors"))
+    assert not any(k.startswith("streams.") for k in b)
+    torch.manual_seed(0)
+    rec = load_recipe("sim_pi0_small", TINY + [f"init_from=\"{base}\""])
+    model = prepare(rec, data).model
+    fresh = prepare(load_recipe("sim_pi0_small", TINY), data).model.state_dict()
+    sd = model.state_dict()
+    for k, v in sd.items():
+        if k.startswith(("expert.", "backbone.")):
+            assert torch.equal(v, b[k]), k
+        else:  # streams keep the fresh initialisation of this seed
+            assert torch.equal(v, fresh[k]), k
+
+
+def test_one_stage_trains_everything_from_the_start(data, tmp_path):
+    run = train("sim_pi0_small", data, tmp_path / "one", TINY + ["one_stage=true", "stage1.steps=1", "stage2.steps=1"])
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["stage"] for m in lines] == ["joint", "joint"]
+    assert lines[0]["loss"] == pytest.approx(lines[0]["act"] + 0.1 * lines[0]["phy"], rel=1e-5)
+
+
+def nan_dataset(root):
+    feats = {"observation.state": {"dtype": "float32", "shape": [9]}, "action": {"dtype": "float32", "shape": [7]},
+             "observation.torque": {"dtype": "float32", "shape": [7]}, "observation.tactile": {"dtype": "float32", "shape": [30]}}
+    w = LeRobotWriter.create(root, fps=20, robot_type="robosuite_panda", features=feats, check_finite=False)
+    for e in range(2):
+        for f in range(6):
+            tq = np.zeros(7)
+            tq[3] = np.nan if (e, f) == (1, 4) else 0.0
+            w.add_frame({"observation.state": np.zeros(9), "action": np.zeros(7), "observation.torque": tq,
+                         "observation.tactile": np.zeros(30)}, task="t")
+        w.save_episode()
+    w.close()
+    return root
+
+
+@pytest.mark.parametrize("case", ["missing_modality", "shape", "nan", "override"])
+def test_bad_input_stops_before_training_and_keeps_existing_files(data, tmp_path, case):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    root, extra = data, []
+    if case == "missing_modality":
+        extra, match, err = ["modalities=[\"tactile\", \"wrench\"]"], "no feature 'observation.wrench'", DatasetError
+    elif case == "shape":
+        extra, match, err = ["embodiment=\"franka\""], r"'observation.state' has shape \[9\].*'franka' expects", DatasetError
+    elif case == "nan":
+        root = nan_dataset(tmp_path / "nan")
+        match, err = r"'observation.torque' at episode 1, frame 4", DatasetError
+    else:
+        extra, match, err = ["stage2.stepz=3"], "unknown recipe key 'stage2.stepz'", RecipeError
+    with pytest.raises(err, match=match):
+        train("sim_pi0_small", root, out, TINY + extra)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "keep me"
+
+
+def test_existing_run_is_not_overwritten(data, tmp_path):
+    run = train("sim_pi0_small", data, tmp_path / "r", TINY + ["stage1.steps=1", "stage2.steps=1"])
+    before = (run / "final" / "model.safetensors").read_bytes()
+    with pytest.raises(RecipeError, match="already holds a run; pass --resume"):
+        train("sim_pi0_small", data, run, TINY)
+    assert (run / "final" / "model.safetensors").read_bytes() == before
