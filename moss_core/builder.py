@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Iterable
 
+from moss_core.experts.base import ActionExpert, config_overrides
 from moss_core.model import MossConfig, MossModel
 from moss_core.registry import REGISTRY
 from moss_core.specs import EmbodimentSpec, ModalitySpec, SpecError
@@ -83,9 +84,11 @@ def _is_path(embodiment) -> bool:
     return isinstance(embodiment, Path) or (isinstance(embodiment, str) and (embodiment.endswith(".toml") or "/" in embodiment))
 
 
-def build_from_config(config: MossConfig) -> MossModel:
+def build_from_config(config: MossConfig, expert: ActionExpert | None = None) -> MossModel:
+    """Rebuild a model from its config; ``expert`` is a ready expert (e.g. loaded from a checkpoint)."""
     expert_cls = REGISTRY.get("experts", config.expert)
-    expert = expert_cls.from_size(config.size, **config.expert_overrides)
+    if expert is None:
+        expert = expert_cls.from_size(config.size, **config.expert_overrides)
     backbone_cls = REGISTRY.get("backbones", config.backbone)
     backbone = backbone_cls(
         out_dim=expert.config.cond_dim, state_dim=config.state_dim,
@@ -108,26 +111,28 @@ def build_policy(
     expert_overrides: dict[str, Any] | None = None,
     weights: str | Path | None = None,
 ) -> MossModel:
-    """Build a MoSS model.  ``weights``: a pretrained expert checkpoint (file, shard index or
-    folder) loaded into ``model.expert``; the streams stay freshly initialised."""
+    """Build a MoSS model.
+
+    weights: a pretrained expert checkpoint in its reference layout (GR00T N1.5: Isaac-GR00T /
+             LeRobot safetensors; pi0: LeRobot), file, shard index or folder.  The expert's
+             config is read from it (``size`` then only names the base the differences are
+             recorded against); the streams and backbone stay freshly initialised.  The
+             loader's report is kept as ``model.weights_report``.
+    """
+    loaded, report = None, None
+    if weights is not None:
+        if expert_overrides:
+            raise SpecError("expert_overrides cannot be combined with weights: the checkpoint fixes the config")
+        expert_cls = REGISTRY.get("experts", expert)
+        loaded, report = expert_cls.from_checkpoint(weights)
+        expert_overrides = config_overrides(loaded.config, expert_cls.configs[size])
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
         backbone_kwargs, expert_overrides,
     )
-    model = build_from_config(config)
-    if weights is not None:
-        load_expert_weights(model, weights)
-    return model
-
-
-def load_expert_weights(model: MossModel, path: str | Path):
-    """Load a reference checkpoint into the expert; returns the loader's report."""
-    load = getattr(type(model.expert), "load_checkpoint", None)
-    if load is None:
-        raise SpecError(f"expert '{model.config.expert}' has no checkpoint loader")
-    report = load(model.expert, path)
+    model = build_from_config(config, loaded)
     model.weights_report = report
-    return report
+    return model
 
 
 def example_batch(model: MossModel, batch_size: int = 1, context_tokens: int = 256, generator=None) -> dict[str, Any]:

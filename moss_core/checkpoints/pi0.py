@@ -72,6 +72,9 @@ class LoadReport:
     loaded: int
     unused: dict[str, list[str]] = field(default_factory=dict)
 
+    def __str__(self) -> str:
+        return self.summary()
+
     def summary(self) -> str:
         lines = [f"pi0 checkpoint {self.path}: {self.loaded} tensors loaded, LM layout '{self.layout}', "
                  f"config from {self.config_source}"]

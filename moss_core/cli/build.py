@@ -36,21 +36,22 @@ def build(
     """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
     import torch
 
-    from moss_core.builder import build_from_config, load_expert_weights, make_config
+    from moss_core.builder import build_from_config, build_policy, make_config
     from moss_core.report import model_table
 
     with handled():
         config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
-        # Without --out or --weights nothing needs real memory: build on the meta device.
-        real = out is not None or weights is not None
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
-            if real:
+            if weights is not None:
+                model = build_policy(embodiment, modalities, expert, size, backbone, variant,
+                                     not no_future_prediction, weights=weights)
+            elif out is not None:
                 model = build_from_config(config)
-            else:
+            else:  # nothing needs real memory: count on the meta device
                 with torch.device("meta"):
                     model = build_from_config(config)
-            report = load_expert_weights(model, weights) if weights is not None else None
-        console.print(model_table(model, context_tokens=context_tokens, weights_report=report))
+        console.print(model_table(model, context_tokens=context_tokens, weights_report=model.weights_report
+                                  if weights is not None else None))
         if out is not None:
             with console.status(f"writing {out}..."):
                 model.save_pretrained(out)

@@ -162,17 +162,16 @@ class ActionExpert(nn.Module):
 
     @classmethod
     def from_size(cls, size: str = "small", **overrides: Any) -> "ActionExpert":
+        """A named config with field overrides (nested config dataclasses take dicts)."""
         if size not in cls.configs:
             raise ValueError(f"expert '{cls.name}' has no size '{size}'; sizes: {', '.join(cls.configs)}")
-        import dataclasses
+        return cls(apply_overrides(cls.configs[size], overrides, cls.name))
 
-        cfg = cls.configs[size]
-        if overrides:
-            unknown = set(overrides) - {f.name for f in dataclasses.fields(cfg)}
-            if unknown:
-                raise ValueError(f"unknown {cls.name} config field(s) {sorted(unknown)}")
-            cfg = dataclasses.replace(cfg, **overrides)
-        return cls(cfg)
+    @classmethod
+    def from_checkpoint(cls, path: Any) -> tuple["ActionExpert", Any]:
+        """Build from a reference checkpoint (file, shard index or folder) -> (expert, report).
+        The config is read from the checkpoint (config file, else tensor shapes)."""
+        raise NotImplementedError(f"expert '{cls.name}' has no checkpoint loader")
 
     def velocity(self, obs: Observation, noisy_actions: Tensor, tau: Tensor) -> Tensor:
         """The bare expert: noisy actions [B, H, A], tau [B] -> velocity [B, H, A]."""
@@ -195,3 +194,40 @@ class LayerKV:
 
     k: list[Tensor] = field(default_factory=list)
     v: list[Tensor] = field(default_factory=list)
+
+
+def apply_overrides(config: Any, overrides: dict[str, Any], what: str) -> Any:
+    """dataclasses.replace with validation; a dict for a dataclass-valued field recurses."""
+    import dataclasses
+
+    if not overrides:
+        return config
+    fields = {f.name for f in dataclasses.fields(config)}
+    unknown = set(overrides) - fields
+    if unknown:
+        raise ValueError(f"unknown {what} config field(s) {sorted(unknown)}; fields: {', '.join(sorted(fields))}")
+    changes = {}
+    for k, v in overrides.items():
+        current = getattr(config, k)
+        if dataclasses.is_dataclass(current) and isinstance(v, dict):
+            v = apply_overrides(current, v, f"{what}.{k}")
+        elif isinstance(current, tuple) and isinstance(v, list):
+            v = tuple(v)
+        changes[k] = v
+    return dataclasses.replace(config, **changes)
+
+
+def config_overrides(config: Any, base: Any) -> dict[str, Any]:
+    """The JSON-able fields where ``config`` differs from ``base`` (inverse of apply_overrides)."""
+    import dataclasses
+
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        a, b = getattr(config, f.name), getattr(base, f.name)
+        if a == b:
+            continue
+        if dataclasses.is_dataclass(a):
+            out[f.name] = config_overrides(a, b)
+        else:
+            out[f.name] = list(a) if isinstance(a, tuple) else a
+    return out

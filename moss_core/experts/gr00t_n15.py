@@ -370,6 +370,13 @@ class GR00T_N15(ActionExpert):
             self.__dict__["_members"] = [GR00TActionMember(self)]
         return self.__dict__["_members"]
 
+    @classmethod
+    def from_checkpoint(cls, path) -> tuple["GR00T_N15", Any]:
+        """An Isaac-GR00T / LeRobot N1.5 checkpoint (file, shard index or folder)."""
+        from moss_core.checkpoints.gr00t import gr00t_from_checkpoint
+
+        return gr00t_from_checkpoint(path, dtype=torch.float32)
+
     def mirror(self, dim: int) -> GR00TPhysicalMember:
         return GR00TPhysicalMember(self.config, dim)
 

@@ -286,6 +286,13 @@ class PI0(ActionExpert):
     def members(self) -> list[Member]:
         return [self.prefix, self.action]
 
+    @classmethod
+    def from_checkpoint(cls, path) -> tuple["PI0", Any]:
+        """A LeRobot pi0 checkpoint (file, shard index or folder)."""
+        from moss_core.checkpoints.pi0 import load_pi0
+
+        return load_pi0(path)
+
     def mirror(self, dim: int) -> PI0Stream:
         cfg = self.config
         return PI0Stream(cfg.expert, dim, cfg.horizon, cfg.min_period, cfg.max_period).to(
