@@ -224,9 +224,8 @@ class MossModel(nn.Module):
         ai = self.expert.action_index
         extra = None
         if self.single is not None:
-            pasts = {m: self._physical_inputs(batch, m)[0] for m in self.config.modalities}
-            present = {m: self._physical_inputs(batch, m)[2] for m in self.config.modalities}
-            extra = self.single(pasts, present)
+            inputs = {m: self._physical_inputs(batch, m) for m in self.config.modalities}
+            extra = self.single({m: v[0] for m, v in inputs.items()}, {m: v[2] for m, v in inputs.items()})
         tokens = []
         for i, mem in enumerate(members):
             if i == ai:
@@ -289,9 +288,10 @@ class MossModel(nn.Module):
     # -- inference ---------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, batch: dict[str, Any], generator: torch.Generator | None = None,
-               num_steps: int | None = None, capture: bool = False) -> SampleOutput:
+               num_steps: int | None = None, capture: bool = False, cache_static: bool = True) -> SampleOutput:
         """Euler integration of actions and physical futures together, in the expert's time
-        convention; static members' (pi0 prefix) K/V are computed once and reused."""
+        convention; static members' (pi0 prefix) K/V are computed once and reused
+        (``cache_static=False`` recomputes them every step, for benchmarks)."""
         state = batch["observation.state"]
         B, dev, dt_ = state.shape[0], state.device, state.dtype
         H, ecfg = self.config.horizon, self.expert.config
@@ -305,7 +305,7 @@ class MossModel(nn.Module):
         for tau_k, dt in self.flow.schedule(n):
             tau = torch.full((B,), tau_k, device=dev, dtype=dt_)
             v_act, v_phy, res = self.velocity(batch, ctx, x, tau, fut, {m: tau for m in self.streams}, cache, capture)
-            cache = res.cache
+            cache = res.cache if cache_static else None
             x = x + dt * v_act
             fut = {m: fut[m] + dt * v_phy[m] for m in v_phy}
             if capture:
