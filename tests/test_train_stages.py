@@ -29,10 +29,10 @@ def weights(run, name):
     return load_file(str(run / "checkpoints" / name / "model.safetensors"))
 
 
-def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path):
-    torch.manual_seed(0)
-    init = prepare(load_recipe("sim_pi0_small", TINY), data).model.state_dict()
-    run = train("sim_pi0_small", data, tmp_path / "run", TINY + ["stage1.steps=3", "stage2.steps=2"])
+@pytest.mark.parametrize("recipe", ["sim_pi0_small", "sim_gr00t_small"])
+def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path, recipe):
+    init = prepare(load_recipe(recipe, TINY), data).model.state_dict()
+    run = train(recipe, data, tmp_path / "run", TINY + ["stage1.steps=3", "stage2.steps=2"])
     s1, s2 = weights(run, "step-000003"), weights(run, "step-000005")
     expert = [k for k in init if k.startswith("expert.")]
     streams = [k for k in init if k.startswith("streams.")]
@@ -55,7 +55,6 @@ def test_base_then_init_from_loads_expert_and_backbone_only(data, tmp_path):
     assert [m["stage"] for m in lines] == ["stage2"] * 2 and all(m["phy"] == 0 for m in lines)  # stage 1 skipped
     b = load_file(str(base / "final" / "model.safetensors"))
     assert not any(k.startswith("streams.") for k in b)
-    torch.manual_seed(0)
     rec = load_recipe("sim_pi0_small", TINY + [f"init_from=\"{base}\""])
     model = prepare(rec, data).model
     fresh = prepare(load_recipe("sim_pi0_small", TINY), data).model.state_dict()

@@ -235,6 +235,8 @@ def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str 
         if (out / RUN_FILE).exists() or ckpt.list_checkpoints(out) or (out / "final").exists():
             raise RecipeError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     ctx = dist_.setup(rec.device, rec.distributed.strategy, rec.distributed.backend)
+    if rec.cpu_threads > 0 and ctx.device.type == "cpu":
+        torch.set_num_threads(rec.cpu_threads)
     try:
         return _train(rec, data, out, ctx, state, max_steps, progress, on_log, on_end)
     finally:
@@ -349,7 +351,7 @@ class _Progress:
             return
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-        self.p = Progress(TextColumn("[bold]{task.fields[stage]}"), BarColumn(), MofNCompleteColumn(),
+        self.p = Progress(TextColumn("[bold]{task.fields[stage]}"), BarColumn(bar_width=24), MofNCompleteColumn(),
                           TextColumn("{task.fields[terms]}"), TextColumn("{task.fields[rate]}"),
                           TimeRemainingColumn())
         self.p.start()
@@ -364,7 +366,7 @@ class _Progress:
             return
         fields = {}
         if rec is not None:
-            fields["terms"] = " ".join(f"{k}={rec[k]:.4f}" for k in rec if k in ("loss", "act", "phy") or k.startswith("phy/"))
+            fields["terms"] = " ".join(f"{k}={rec[k]:.3f}" for k in ("loss", "act", "phy") if k in rec)
             fields["rate"] = f"{rec['steps_per_s']:.1f} it/s"
         self.p.update(self.task, completed=step, **fields)
 

@@ -80,6 +80,7 @@ class Recipe:
     log_every: int = 10
     init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
     device: str = "auto"  # "auto" | "cpu" | "cuda"
+    cpu_threads: int = 0  # torch intra-op threads on CPU; 0 keeps torch's default
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
     expert_overrides: dict[str, Any] = field(default_factory=dict)
     description: str = ""
