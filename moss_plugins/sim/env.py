@@ -1,0 +1,149 @@
+"""``MossSimEnv``: a gymnasium env around one task's robosuite scene.
+
+robosuite's own GymWrapper fails gymnasium's ``check_env`` (metadata None, horizon reported as
+termination), so this class speaks gymnasium directly.
+
+Observation (a ``spaces.Dict``; all float32 unless noted):
+    observation.state              [9]  eef position (3), eef orientation as axis-angle relative to HOME_MAT (3),
+                                        gripper opening (1), finger joint velocities (2)
+    observation.environment_state  [10] visible scene features: object position (3),
+                                        quaternion xyzw (4), eef minus object (3); never the hidden value
+    observation.<modality>         [d]  one per sensor adapter (tactile 30, torque 7, wrench 6, ...)
+    observation.images.agentview   [h, w, 3] uint8, only with ``render=True``
+Action: [7] in [-1, 1]: OSC_POSE delta (dx dy dz droll dpitch dyaw, scaled to 3 cm / 0.2 rad)
+        and the gripper (sign: +1 closes, -1 opens, 0 holds).
+info: "success" bool, "failure" str (see tasks.FAILURES), "hidden" dict, "task" str.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from moss_plugins.sim.scene import MossTableEnv
+from moss_plugins.sim.sensing import check_reading
+from moss_plugins.sim.tasks import ENV_STATE_DIM, TASKS, Task
+
+STATE_DIM = 9
+ACTION_DIM = 7
+EMBODIMENT = "robosuite_panda"
+HOME_MAT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # gripper pointing down, fingers along y
+
+
+def unknown_task_message(name: str) -> str:
+    import difflib
+
+    msg = f"unknown task '{name}'; known tasks: {', '.join(sorted(TASKS))}"
+    close = difflib.get_close_matches(name, list(TASKS), n=1, cutoff=0.4)
+    return msg + (f" (did you mean '{close[0]}'?)" if close else "")
+
+
+def make_task(name: str) -> Task:
+    if name not in TASKS:
+        raise KeyError(unknown_task_message(name))
+    return TASKS[name]()
+
+
+def resolve_modalities(extra: Sequence[str] = ()) -> dict:
+    """The embodiment's modalities plus ``extra`` ones, name -> ModalitySpec (registry order)."""
+    from moss_core.registry import REGISTRY
+
+    emb = REGISTRY.get("embodiments", EMBODIMENT)
+    names = list(emb.sensors) + [m for m in extra if m not in emb.sensors]
+    return {n: REGISTRY.get("modalities", n) for n in names}
+
+
+class MossSimEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, task: str = "SortByWeight", modalities: Sequence[str] = (), render: bool = False,
+                 camera_size: int = 84, render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode '{render_mode}' not in {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.images = bool(render or render_mode == "rgb_array")
+        self.task = make_task(task)
+        self.task_name = task
+        self.camera_size = camera_size
+        self.sim_env = MossTableEnv(self.task, render=self.images, camera_size=camera_size)
+        self.specs = resolve_modalities(modalities)
+        self.sensors = {}
+        for name, spec in self.specs.items():
+            adapter = spec.sensor_adapter("robosuite")(self.sim_env)
+            if adapter.dim != spec.dim:
+                raise ValueError(f"sensor adapter for '{name}' has dim {adapter.dim}, modality spec declares {spec.dim}")
+            self.sensors[name] = adapter
+        box = lambda d: spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32)  # noqa: E731
+        obs = {"observation.state": box(STATE_DIM), "observation.environment_state": box(ENV_STATE_DIM)}
+        obs.update({spec.key: box(spec.dim) for spec in self.specs.values()})
+        if self.images:
+            obs["observation.images.agentview"] = spaces.Box(0, 255, (camera_size, camera_size, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        self.fps = self.sim_env.control_freq
+        self.horizon = self.task.horizon
+        self._t = 0
+        self._last_image = None
+
+    @property
+    def instruction(self) -> str:
+        return self.task.instruction
+
+    # -- observation ------------------------------------------------------------------------
+    def _state(self) -> np.ndarray:
+        from robosuite.utils.transform_utils import mat2quat, quat2axisangle
+
+        env = self.sim_env
+        q = env.gripper_qpos()
+        # orientation relative to the gripper-down home pose: near 0 and continuous (the absolute
+        # axis-angle of a downward gripper sits at |angle| ~ pi, where it flips sign)
+        rel = quat2axisangle(mat2quat(HOME_MAT.T @ env.eef_mat))
+        return np.concatenate([env.eef_pos, rel, [q[0] - q[1]], env.gripper_qvel()]).astype(np.float32)
+
+    def _observe(self, rs_obs: dict | None) -> dict:
+        obs = {
+            "observation.state": self._state(),
+            "observation.environment_state": self.task.environment_state(self.sim_env),
+        }
+        for name, adapter in self.sensors.items():
+            obs[self.specs[name].key] = check_reading(name, adapter.read(), adapter.dim)
+        if self.images:
+            img = rs_obs["agentview_image"][::-1].copy()  # OpenGL rows run bottom-up
+            obs["observation.images.agentview"] = img.astype(np.uint8)
+            self._last_image = obs["observation.images.agentview"]
+        return obs
+
+    def _info(self, status) -> dict:
+        return {"success": bool(status.success), "failure": status.failure, "hidden": dict(self.task.hidden),
+                "task": self.instruction, "is_success": bool(status.success)}
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.task.rng = self.np_random
+        rs_obs = self.sim_env.reset()
+        for adapter in self.sensors.values():
+            adapter.reset()
+        self._t = 0
+        return self._observe(rs_obs), self._info(self.task.status(self.sim_env))
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        rs_obs, _, _, _ = self.sim_env.step(action)
+        self._t += 1
+        self.task.step_update(self.sim_env)
+        status = self.task.status(self.sim_env)
+        truncated = self._t >= self.horizon and not status.done
+        if truncated:
+            status.failure = "timeout"
+        info = self._info(status)
+        return self._observe(rs_obs), float(status.success), bool(status.done), bool(truncated), info
+
+    def render(self):
+        return self._last_image
+
+    def close(self):
+        self.sim_env.close()

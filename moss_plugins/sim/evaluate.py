@@ -1,0 +1,144 @@
+"""Closed-loop evaluation of a policy on a sim task, with action chunking.
+
+    from moss_plugins.sim.evaluate import evaluate
+    res = evaluate(policy, "SortByWeight", episodes=50, seed=1000, n_action_steps=8, dead=("torque",))
+    res["success_rate"], res["ci95"], res["failures"]
+
+``policy`` follows MossPolicy's interface: ``reset()`` at episode start and
+``predict_action(obs, dead=...) -> out`` with ``out.actions [H, A]``; the first
+``n_action_steps`` actions of each chunk are executed, then it re-plans.  ``obs`` is the env's
+observation dict plus ``"task"`` (the instruction string).  ``dead`` marks sensors as failed
+(their stream is masked out and their reading zeroed); ``zero`` only zeroes the reading
+(the model still believes the sensor works).
+
+Evaluation seeds start at ``seed`` (default 1000) so they never repeat the collection seeds (0..).
+With ``workers > 1`` episodes run in forked processes; pass a checkpoint path (str) as the policy
+to have each worker load its own copy.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+from collections import Counter
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+EVAL_SEED = 1000
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (well-behaved at 0 and n)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[str] = (),
+                zero: Sequence[str] = ()) -> dict[str, Any]:
+    """One closed-loop episode -> {"seed", "success", "failure", "hidden", "steps"}."""
+    blank = {f"observation.{m}" for m in (*dead, *zero)}
+    for key in blank:
+        if key not in env.observation_space.spaces:
+            raise KeyError(f"cannot silence '{key}': the env observes {sorted(env.observation_space.spaces)}")
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    steps, done = 0, False
+    while not done:
+        frame = {k: (np.zeros_like(v) if k in blank else v) for k, v in obs.items()}
+        frame["task"] = env.instruction
+        chunk = np.asarray(policy.predict_action(frame, dead=tuple(dead)).actions)
+        for action in chunk[: max(1, n_action_steps)]:
+            obs, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            if terminated or truncated:
+                done = True
+                break
+    return {"seed": int(seed), "success": bool(info["success"]), "failure": info["failure"],
+            "hidden": info["hidden"], "steps": steps}
+
+
+def summarize(task: str, records: list[dict[str, Any]], **settings: Any) -> dict[str, Any]:
+    n = len(records)
+    k = sum(r["success"] for r in records)
+    lo, hi = wilson_interval(k, n)
+    return {
+        "task": task,
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n if n else 0.0,
+        "ci95": [lo, hi],
+        "failures": dict(Counter(r["failure"] for r in records if not r["success"])),
+        "mean_steps": float(np.mean([r["steps"] for r in records])) if n else 0.0,
+        "settings": settings,
+        "per_episode": records,
+    }
+
+
+# -- workers ---------------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(policy, task: str, modalities: Sequence[str]) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    if isinstance(policy, str):
+        from moss_core.policy import MossPolicy
+
+        policy = MossPolicy.from_checkpoint(policy)
+    from moss_plugins.sim.env import MossSimEnv
+
+    _WORKER.update(policy=policy, env=MossSimEnv(task, modalities=modalities))
+
+
+def _worker_run(args) -> dict[str, Any]:
+    seed, n, dead, zero = args
+    return run_episode(_WORKER["env"], _WORKER["policy"], seed, n, dead, zero)
+
+
+def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_action_steps: int = 8,
+             dead: Iterable[str] = (), zero: Iterable[str] = (), modalities: Sequence[str] = (),
+             workers: int = 1, on_episode: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
+    """Run ``episodes`` episodes (seeds seed..seed+episodes-1) -> summary dict (JSON-able).
+
+    on_episode(i, record) is called as each episode finishes (progress bars)."""
+    from moss_plugins.sim.env import make_task
+
+    make_task(task)  # unknown task -> KeyError listing the known ones
+    if episodes <= 0:
+        raise ValueError(f"episodes must be a positive int, got {episodes}")
+    if n_action_steps <= 0:
+        raise ValueError(f"n_action_steps must be a positive int, got {n_action_steps}")
+    dead, zero = tuple(dead), tuple(zero)
+    jobs = [(seed + i, n_action_steps, dead, zero) for i in range(episodes)]
+    records: list[dict[str, Any]] = []
+    if workers <= 1:
+        if isinstance(policy, str):
+            from moss_core.policy import MossPolicy
+
+            policy = MossPolicy.from_checkpoint(policy)
+        from moss_plugins.sim.env import MossSimEnv
+
+        env = MossSimEnv(task, modalities=modalities)
+        try:
+            for i, job in enumerate(jobs):
+                records.append(run_episode(env, policy, *job))
+                if on_episode:
+                    on_episode(i, records[-1])
+        finally:
+            env.close()
+    else:
+        ctx = mp.get_context("fork")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, task, tuple(modalities))) as pool:
+            for i, rec in enumerate(pool.imap(_worker_run, jobs)):
+                records.append(rec)
+                if on_episode:
+                    on_episode(i, rec)
+    return summarize(task, records, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
+                     modalities=list(modalities))

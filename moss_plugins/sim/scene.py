@@ -1,0 +1,143 @@
+"""The robosuite side: one ManipulationEnv (Panda on a table, OSC_POSE) whose objects, hidden
+variable and success check come from a :class:`~moss_plugins.sim.tasks.Task`.
+
+robosuite 1.5 has no SingleArmEnv; custom tasks subclass ``ManipulationEnv`` directly.
+Hidden variables are applied at reset on the compiled model (``body_mass``, ``geom_size``) so no
+episode pays for an XML rebuild (``hard_reset=False``).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+from robosuite.controllers import load_composite_controller_config
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+from robosuite.models.arenas import TableArena
+from robosuite.models.grippers import GRIPPER_MAPPING, PandaGripper
+from robosuite.models.tasks import ManipulationTask
+
+TABLE_TOP_Z = 0.8
+TABLE_SIZE = (0.8, 0.8, 0.05)
+
+# OSC gains: much stiffer than robosuite's default kp=150 so that a payload barely sags
+# (DESIGN.md: a 1 kg cube hung 6 cm low at kp=150, leaking mass into the state).
+OSC_KP = (1500.0, 1500.0, 1500.0, 300.0, 300.0, 300.0)
+OSC_MAX_DELTA = (0.03, 0.03, 0.03, 0.2, 0.2, 0.2)  # m and rad per control step at input 1
+
+
+class FinePandaGripper(PandaGripper):
+    """Panda gripper whose command moves 0.1 of its range per control step (stock: 0.2),
+
+    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range)."""
+
+    @property
+    def speed(self):
+        return 0.1
+
+
+GRIPPER_MAPPING.setdefault("FinePandaGripper", FinePandaGripper)
+
+
+def controller_config(kp=OSC_KP) -> dict:
+    cfg = copy.deepcopy(load_composite_controller_config(controller="BASIC", robot="Panda"))
+    arm = cfg["body_parts"]["right"] if "right" in cfg["body_parts"] else cfg["body_parts"]["arms"]["right"]
+    arm.update(kp=list(kp), output_max=list(OSC_MAX_DELTA), output_min=[-x for x in OSC_MAX_DELTA])
+    return cfg
+
+
+class MossTableEnv(ManipulationEnv):
+    """Panda + table + the task's objects.  ``task`` supplies the task-specific hooks."""
+
+    def __init__(self, task, control_freq: int = 20, render: bool = False, camera_size: int = 84, seed=None):
+        self.task = task
+        self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
+        super().__init__(
+            robots="Panda",
+            controller_configs=controller_config(getattr(task, "osc_kp", OSC_KP)),
+            gripper_types="FinePandaGripper",
+            initialization_noise=None,
+            use_camera_obs=render,
+            has_renderer=False,
+            has_offscreen_renderer=render,
+            control_freq=control_freq,
+            lite_physics=True,
+            horizon=task.horizon,
+            ignore_done=True,
+            hard_reset=False,
+            camera_names="agentview",
+            camera_heights=camera_size,
+            camera_widths=camera_size,
+            seed=seed,
+        )
+
+    # -- model ---------------------------------------------------------------------------
+    def _load_model(self):
+        super()._load_model()
+        robot = self.robots[0]
+        robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](TABLE_SIZE[0]))
+        arena = TableArena(table_full_size=TABLE_SIZE, table_friction=(1.0, 5e-3, 1e-4), table_offset=self.table_offset)
+        arena.set_origin([0, 0, 0])
+        self.model = ManipulationTask(
+            mujoco_arena=arena,
+            mujoco_robots=[robot.robot_model],
+            mujoco_objects=self.task.build_objects(self),
+        )
+
+    def _setup_references(self):
+        super()._setup_references()
+        self.task.setup_references(self)
+
+    def _pre_action(self, action, policy_step=False):
+        super()._pre_action(action, policy_step)
+        self.task.substep_update(self)  # every physics substep: forces the control-rate view would alias
+
+    def _reset_internal(self):
+        super()._reset_internal()
+        self.task.reset_scene(self)
+
+    # -- helpers used by tasks, experts and sensors ----------------------------------------
+    @property
+    def robot(self):
+        return self.robots[0]
+
+    @property
+    def eef_pos(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xpos[self.robot.eef_site_id["right"]])
+
+    @property
+    def eef_mat(self) -> np.ndarray:
+        return np.array(self.sim.data.site_xmat[self.robot.eef_site_id["right"]]).reshape(3, 3)
+
+    def gripper_qpos(self) -> np.ndarray:
+        return np.array(self.sim.data.qpos[self.robot._ref_gripper_joint_pos_indexes["right"]])
+
+    def gripper_qvel(self) -> np.ndarray:
+        return np.array(self.sim.data.qvel[self.robot._ref_gripper_joint_vel_indexes["right"]])
+
+    def contact_force(self, geoms_a: set[int], geoms_b: set[int] | None = None) -> np.ndarray:
+        """Sum of contact forces (world frame, N) acting between geom sets a and b (b=None: anything)."""
+        import mujoco
+
+        m, d = self.sim.model._model, self.sim.data._data
+        total = np.zeros(3)
+        buf = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if g1 in geoms_a and (geoms_b is None or g2 in geoms_b):
+                sign = -1.0  # contact frame normal points from geom1 to geom2: force on geom1 is -f
+            elif g2 in geoms_a and (geoms_b is None or g1 in geoms_b):
+                sign = 1.0
+            else:
+                continue
+            mujoco.mj_contactForce(m, d, i, buf)
+            frame = c.frame.reshape(3, 3)  # rows: normal, tangent1, tangent2
+            total += sign * (frame.T @ buf[:3])
+        return total
+
+    def reward(self, action=None):
+        return 0.0  # the gymnasium env computes task status once per step
+
+    def _check_success(self):
+        return bool(self.task.status(self).success)

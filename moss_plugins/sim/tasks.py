@@ -1,0 +1,365 @@
+"""The tasks: what is on the table, what is hidden, and when an episode has succeeded or failed.
+
+Every task hides one physical quantity that neither the camera nor ``observation.state`` /
+``observation.environment_state`` shows; only physical feedback (torque, wrench, tactile) reveals it:
+
+    SortByWeight   mass of an identical-looking block        -> place left if light, right if heavy
+    FragileGrasp   size of the egg's contact surface           -> grip hard enough to hold, not to crack
+    BoardWipe      height of the board's top surface           -> press within a force band while wiping
+
+Where a hidden quantity is geometric, the *collision* geometry carries it and the *visual*
+geometry stays the nominal one in every episode, so rendered frames do not give it away.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject
+from robosuite.utils.transform_utils import convert_quat
+
+from moss_plugins.sim.meshes import CACHE, egg_mesh, export_stl
+from moss_plugins.sim.scene import TABLE_TOP_Z
+
+START_X = -0.06  # objects start a little in front of the home eef (x = -0.10), to keep episodes short
+ENV_STATE_DIM = 10  # object position (3), object quaternion xyzw (4), eef minus object position (3)
+FAILURES = ("", "dropped", "broken", "wrong_side", "timeout", "marks_left", "too_much_force")
+
+
+@dataclass
+class Status:
+    success: bool = False
+    failure: str = ""  # one of FAILURES; "" while running or on success
+    done: bool = False
+
+
+class Task:
+    """Base: subclasses set the class attributes and implement the hooks."""
+
+    name: str = ""
+    instruction: str = ""
+    horizon: int = 100
+    hidden_names: tuple[str, ...] = ()
+
+    def __init__(self) -> None:
+        self.rng = np.random.default_rng(0)
+        self.hidden: dict[str, float] = {}
+        self.object_body_id = -1
+
+    # hooks called by MossTableEnv
+    def build_objects(self, env) -> list:
+        raise NotImplementedError
+
+    def setup_references(self, env) -> None:
+        raise NotImplementedError
+
+    def reset_scene(self, env) -> None:
+        raise NotImplementedError
+
+    def substep_update(self, env) -> None:
+        """Called before every physics substep (accumulate forces over the control step)."""
+
+    def step_update(self, env) -> None:
+        """Called after every control step (track latched events: breaking, peak force, wiped marks)."""
+
+    def status(self, env) -> Status:
+        raise NotImplementedError
+
+    # visible features
+    def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        pos = np.array(env.sim.data.body_xpos[self.object_body_id])
+        quat = convert_quat(np.array(env.sim.data.body_xquat[self.object_body_id]), to="xyzw")
+        return pos, quat
+
+    def environment_state(self, env) -> np.ndarray:
+        pos, quat = self.object_pose(env)
+        return np.concatenate([pos, quat, env.eef_pos - pos]).astype(np.float32)
+
+    def _set_free_pose(self, env, joint: str, pos, quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> None:
+        env.sim.data.set_joint_qpos(joint, np.concatenate([np.asarray(pos, float), np.asarray(quat_wxyz, float)]))
+
+    def _object_geoms(self, env, obj) -> set[int]:
+        return {env.sim.model.geom_name2id(g) for g in obj.contact_geoms}
+
+    def _gripper_geoms(self, env) -> set[int]:
+        g = env.robot.gripper["right"]
+        names = [n for group in g.important_geoms.values() for n in group]
+        return {env.sim.model.geom_name2id(n) for n in names}
+
+    def _pad_normal(self, env, obj_geoms: set[int]) -> float:
+        """Mean over the two pads of |force| the pads press on the object with (N)."""
+        pads = [env.sim.model.geom_name2id(f"gripper0_right_finger{i}_pad_collision") for i in (1, 2)]
+        forces = [np.linalg.norm(env.contact_force({p}, obj_geoms)) for p in pads]
+        return float(np.mean(forces))
+
+    def _resize_geom(self, env, gid: int, size, pos=None) -> None:
+        """Resize a box or ellipsoid geom of the compiled model, with its bounding volumes
+        (MuJoCo's broad phase uses geom_rbound and geom_aabb; stale ones miss contacts)."""
+        m = env.sim.model
+        size = np.asarray(size, dtype=float)
+        m.geom_size[gid] = size
+        m._model.geom_aabb[gid] = np.r_[0.0, 0.0, 0.0, size]
+        m.geom_rbound[gid] = float(np.linalg.norm(size)) if m.geom_type[gid] == 6 else float(size.max())
+        if pos is not None:
+            m.geom_pos[gid] = pos
+
+    def _reset_gripper(self, env) -> None:
+        env.robot.gripper["right"].current_action = np.zeros(2)  # robosuite keeps it across soft resets
+
+
+# ----------------------------------------------------------------------------------------------
+class SortByWeight(Task):
+    """Lift an identical-looking block; light -> left zone (+y), heavy -> right zone (-y).
+
+    Masses are capped (0.1 vs 0.5 kg) and the OSC is stiff, so the held block sags < 1 mm
+    more when heavy (measured in tests); the torque / wrench difference is several N m / N.
+    """
+
+    name = "SortByWeight"
+    instruction = "put the block on the left if it is light and on the right if it is heavy"
+    horizon = 100
+    hidden_names = ("mass",)
+    LIGHT, HEAVY = 0.1, 0.5
+    HALF = 0.022
+    ZONE_Y = 0.13  # |y| of the zone centres
+    ZONE_RADIUS = 0.06
+
+    def build_objects(self, env):
+        self.block = BoxObject(name="block", size=[self.HALF] * 3, rgba=[0.8, 0.2, 0.2, 1.0], density=1000.0,
+                               friction=(1.5, 0.005, 0.0001))
+        return [self.block]
+
+    def setup_references(self, env):
+        self.object_body_id = env.sim.model.body_name2id(self.block.root_body)
+        self.block_geoms = self._object_geoms(env, self.block)
+        self.base_mass = float(env.sim.model.body_mass[self.object_body_id])
+        self.base_inertia = np.array(env.sim.model.body_inertia[self.object_body_id])
+
+    def reset_scene(self, env):
+        heavy = bool(self.rng.integers(2))
+        mass = self.HEAVY if heavy else self.LIGHT
+        self.hidden = {"mass": mass, "heavy": float(heavy)}
+        env.sim.model.body_mass[self.object_body_id] = mass
+        env.sim.model.body_inertia[self.object_body_id] = self.base_inertia * (mass / self.base_mass)
+        xy = self.rng.uniform(-0.01, 0.01, size=2)
+        self._set_free_pose(env, self.block.joints[0], [START_X + xy[0], xy[1], TABLE_TOP_Z + self.HALF])
+        self._reset_gripper(env)
+        env.sim.forward()
+
+    def target_y(self, heavy: bool) -> float:
+        return -self.ZONE_Y if heavy else self.ZONE_Y
+
+    def status(self, env) -> Status:
+        pos, _ = self.object_pose(env)
+        on_table = pos[2] < TABLE_TOP_Z + self.HALF + 0.005
+        touching = np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.block_geoms)) > 1e-6
+        if not on_table or touching:
+            return Status()
+        heavy = self.hidden["heavy"] > 0.5
+        for side_heavy in (False, True):
+            centre = np.array([START_X, self.target_y(side_heavy)])
+            if np.linalg.norm(pos[:2] - centre) < self.ZONE_RADIUS:
+                if side_heavy == heavy:
+                    return Status(success=True, done=True)
+                return Status(failure="wrong_side", done=True)
+        if np.linalg.norm(pos[:2] - [START_X, 0.0]) > 0.06:  # left the start area but landed in no zone
+            return Status(failure="dropped", done=True)
+        return Status()
+
+
+# ----------------------------------------------------------------------------------------------
+def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -> Path:
+    """MJCF of an egg: trimesh mesh as the visual, an ellipsoid collision geom resized per episode.
+
+    The collision ellipsoid is compiled at its largest size (bounding volumes are built at compile
+    time, so it may only shrink at runtime)."""
+    mesh = egg_mesh(radius=visual_radius, height_ratio=length_ratio)
+    stl = export_stl(mesh, "egg")
+    hz = (mesh.bounds[1, 2] - mesh.bounds[0, 2]) / 2
+    big = (max_half_width * length_ratio, max_half_width, max_half_width)
+    xml = f"""<mujoco model="egg">
+  <asset><mesh file="{stl}" name="egg_mesh"/></asset>
+  <worldbody><body><body name="object">
+    <geom type="ellipsoid" size="{big[0]} {big[1]} {big[2]}" density="400" friction="1.2 0.01 0.001"
+          solref="0.004 1" group="0" rgba="1 1 1 0"/>
+    <geom type="mesh" mesh="egg_mesh" euler="0 1.5708 0" contype="0" conaffinity="0" group="1"
+          rgba="0.95 0.9 0.8 1"/>
+  </body>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 -{visual_radius}" name="bottom_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 {visual_radius}" name="top_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="{hz} {hz} 0" name="horizontal_radius_site"/>
+  </body></worldbody>
+</mujoco>"""
+    path = CACHE / f"egg_{visual_radius:.4f}_{max_half_width:.4f}.xml"
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(xml)
+    os.replace(tmp, path)
+    return path
+
+
+EGG_Y = -0.04
+
+
+class FragileGrasp(Task):
+    """Pick the egg (lying on its side, long axis along x) and place it on the dish, unbroken.
+
+    Hidden: the egg's half-width w (small or large); the pads squeeze across y.  The egg
+    breaks when the mean pad normal force exceeds BREAK_N.  The finger servo pushes
+    ~1000 N/m x (w - command), so squeezing to a command fit for the other size either never
+    touches (small egg: dropped) or cracks it (large egg: broken).
+    """
+
+    name = "FragileGrasp"
+    instruction = "pick up the egg gently and place it on the dish"
+    horizon = 100
+    hidden_names = ("half_width",)
+    SIZES = ((0.017, 0.019), (0.029, 0.031))  # half-width ranges (m): small, large
+    NOMINAL = 0.024
+    LENGTH_RATIO = 1.3
+    BREAK_N = 8.0
+    DISH_XY = np.array([START_X, 0.1])
+    DISH_RADIUS = 0.06
+
+    def build_objects(self, env):
+        self.egg = MujocoXMLObject(str(_egg_xml(self.NOMINAL, self.SIZES[1][1], self.LENGTH_RATIO)), name="egg", joints=[dict(type="free", damping="0.0005")],
+                                   obj_type="all", duplicate_collision_geoms=False)
+        self.dish = CylinderObject(name="dish", size=[self.DISH_RADIUS, 0.004], rgba=[0.3, 0.5, 0.8, 1], joints=None,
+                                   friction=(1.5, 0.005, 0.0001))
+        self.dish.get_obj().set("pos", f"{self.DISH_XY[0]} {self.DISH_XY[1]} {TABLE_TOP_Z + 0.004}")
+        return [self.egg, self.dish]
+
+    def setup_references(self, env):
+        self.object_body_id = env.sim.model.body_name2id(self.egg.root_body)
+        self.egg_geoms = self._object_geoms(env, self.egg)
+        self.collision_geom = env.sim.model.geom_name2id(self.egg.contact_geoms[0])
+        self.dish_geoms = self._object_geoms(env, self.dish)
+
+    def reset_scene(self, env):
+        large = bool(self.rng.integers(2))
+        w = float(self.rng.uniform(*self.SIZES[int(large)]))
+        self.hidden = {"half_width": w, "large": float(large)}
+        # ellipsoid semi-axes: x long, y across the pads, z
+        self._resize_geom(env, self.collision_geom, [w * self.LENGTH_RATIO, w, w])
+        xy = self.rng.uniform(-0.005, 0.005, size=2)
+        self._set_free_pose(env, self.egg.joints[0], [START_X + xy[0], EGG_Y + xy[1], TABLE_TOP_Z + w + 0.001])
+        self.broken = False
+        self.peak_force = 0.0
+        self._reset_gripper(env)
+        env.sim.forward()
+
+    def step_update(self, env):
+        f = self._pad_normal(env, self.egg_geoms)
+        self.peak_force = max(self.peak_force, f)
+        if f > self.BREAK_N:
+            self.broken = True
+
+    def status(self, env) -> Status:
+        if self.broken:
+            return Status(failure="broken", done=True)
+        pos, _ = self.object_pose(env)
+        w = self.hidden["half_width"]
+        touching_gripper = np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.egg_geoms)) > 1e-6
+        low = pos[2] < TABLE_TOP_Z + 0.008 + w + 0.005
+        if low and not touching_gripper:
+            if np.linalg.norm(pos[:2] - self.DISH_XY) < self.DISH_RADIUS and pos[2] > TABLE_TOP_Z + w + 0.004:
+                return Status(success=True, done=True)
+            if np.linalg.norm(pos[:2] - np.array([START_X, EGG_Y])) > 0.04:
+                return Status(failure="dropped", done=True)
+        return Status()
+
+
+# ----------------------------------------------------------------------------------------------
+class BoardWipe(Task):
+    """Wipe five marks off a board with the closed gripper, pressing within a force band.
+
+    Hidden: the board's top height (collision box resized per episode; the drawn box is the
+    nominal one).  A mark is wiped when the fingers pass over it (|y - y_mark| < MARK_RADIUS)
+    pressing with at least MIN_N on the board; pressing harder than MAX_N fails the episode.
+    """
+
+    name = "BoardWipe"
+    instruction = "wipe the marks off the board with steady contact"
+    horizon = 80
+    hidden_names = ("height",)
+    HEIGHTS = (0.02, 0.06)  # board thickness range (m), uniform
+    NOMINAL = 0.04
+    HALF_XY = (0.08, 0.16)
+    MARKS_Y = np.linspace(-0.1, 0.1, 5)
+    MARK_RADIUS = 0.02
+    MIN_N, MAX_N = 3.0, 40.0
+    # compliant in z only (robosuite's default kp): with kp=1500 the task-space inertia makes the
+    # arm ~6e4 N/m stiff in z, so a 1 mm press error would already exceed MAX_N; stiff in x, y so
+    # the sweep keeps pace against friction
+    osc_kp = (1500.0, 1500.0, 150.0, 300.0, 300.0, 300.0)
+
+    CENTRE_Z = 0.01  # board body centre above the table; boxes grow symmetrically about it
+
+    def build_objects(self, env):
+        hx, hy = self.HALF_XY
+        # The collision box is compiled at the largest height (MuJoCo builds bounding volumes at
+        # compile time, so geoms may only shrink at runtime) and resized about the body centre: a
+        # static body's geom offsets are not re-applied at runtime, sizes are.  The box floating
+        # above the table for thin boards does not matter, the board is welded to the world.
+        # The visual box is set to the nominal height once, after compiling.
+        self.board = BoxObject(name="board", size=[hx, hy, self.HEIGHTS[1] - self.CENTRE_Z], rgba=[0.6, 0.6, 0.55, 1],
+                               joints=None, friction=(0.15, 0.005, 0.0001))
+        self.board.get_obj().set("pos", f"{START_X} 0 {TABLE_TOP_Z + self.CENTRE_Z}")
+        return [self.board]
+
+    def setup_references(self, env):
+        self.object_body_id = env.sim.model.body_name2id(self.board.root_body)
+        self.board_geoms = self._object_geoms(env, self.board)
+        self.collision_geom = next(iter(self.board_geoms))
+        self.base_size = np.array(env.sim.model.geom_size[self.collision_geom])
+        visual = env.sim.model.geom_name2id(self.board.visual_geoms[0])
+        env.sim.model.geom_size[visual] = [*self.HALF_XY, self.NOMINAL - self.CENTRE_Z]
+
+    def reset_scene(self, env):
+        h = float(self.rng.uniform(*self.HEIGHTS))
+        self.hidden = {"height": h}
+        self._resize_geom(env, self.collision_geom, [self.base_size[0], self.base_size[1], h - self.CENTRE_Z])
+        self.wiped = np.zeros(len(self.MARKS_Y), dtype=bool)
+        self.peak_force = 0.0
+        self.too_much = False
+        self._force_sum, self._substeps = 0.0, 0
+        self._reset_gripper(env)
+        env.sim.forward()
+
+    def object_pose(self, env):
+        """The board as drawn: its nominal top centre (the true top is the hidden variable)."""
+        pos = np.array([START_X, 0.0, TABLE_TOP_Z + self.NOMINAL])
+        return pos, np.array([0.0, 0.0, 0.0, 1.0])
+
+    def board_force(self, env) -> float:
+        return float(np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.board_geoms)))
+
+    def substep_update(self, env):
+        self._force_sum += self.board_force(env)
+        self._substeps += 1
+
+    def step_update(self, env):
+        # mean contact force over the control step: the chattering contact aliases at 20 Hz, and a
+        # real wrist F/T reading is low-pass filtered at about that rate too
+        f = self._force_sum / max(self._substeps, 1)
+        self._force_sum, self._substeps = 0.0, 0
+        self.peak_force = max(self.peak_force, f)
+        if f > self.MAX_N:
+            self.too_much = True
+        if f >= self.MIN_N:
+            y = env.eef_pos[1]
+            self.wiped |= np.abs(self.MARKS_Y - y) < self.MARK_RADIUS
+
+    def status(self, env) -> Status:
+        if self.too_much:
+            return Status(failure="too_much_force", done=True)
+        if self.wiped.all():
+            return Status(success=True, done=True)
+        if env.eef_pos[1] > self.MARKS_Y[-1] + 0.03:  # swept past the last mark without wiping them all
+            return Status(failure="marks_left", done=True)
+        return Status()
+
+
+TASKS: dict[str, type[Task]] = {t.name: t for t in (SortByWeight, FragileGrasp, BoardWipe)}
