@@ -122,3 +122,56 @@ def test_reader_errors(tmp_path):
     write(tmp_path, [3])
     with pytest.raises(DatasetError, match="observation.tactile.*its features"):
         LeRobotDataset(tmp_path, keys=["observation.tactile"])
+
+
+def test_reads_a_dataset_laid_out_by_lerobot_itself(tmp_path):
+    """As LeRobot + HF datasets write it: variable-length list columns, tasks indexed by the task
+    string (pandas index column), image structs, 2 files referenced by the episodes table."""
+    import io
+
+    import pyarrow as pa
+    from PIL import Image
+
+    feats = {"observation.state": {"dtype": "float32", "shape": [2], "names": {"motors": ["a", "b"]}},
+             "action": {"dtype": "float32", "shape": [2], "names": None},
+             "observation.tactile": {"dtype": "float32", "shape": [3], "names": None},
+             "observation.images.top": {"dtype": "image", "shape": [4, 4, 3], "names": ["height", "width", "channel"]},
+             "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+             "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+             "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+             "index": {"dtype": "int64", "shape": [1], "names": None},
+             "task_index": {"dtype": "int64", "shape": [1], "names": None}}
+    info = {"codebase_version": "v3.0", "robot_type": "so100", "total_episodes": 2, "total_frames": 5, "total_tasks": 1,
+            "chunks_size": 1000, "fps": 30, "splits": {"train": "0:2"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "features": feats}
+    (tmp_path / "meta/episodes/chunk-000").mkdir(parents=True)
+    (tmp_path / "data/chunk-000").mkdir(parents=True)
+    (tmp_path / "meta/info.json").write_text(json.dumps(info))
+
+    def png(v):
+        buf = io.BytesIO()
+        Image.fromarray(np.full((4, 4, 3), v, np.uint8)).save(buf, format="PNG")
+        return buf.getvalue()
+
+    for file, (ep, n, start) in enumerate([(0, 3, 0), (1, 2, 3)]):
+        rows = range(start, start + n)
+        pq.write_table(pa.table({
+            "observation.state": pa.array([[float(i), -float(i)] for i in rows], pa.list_(pa.float32())),
+            "action": pa.array([[0.0, 1.0]] * n, pa.list_(pa.float32())),
+            "observation.tactile": pa.array([[float(i)] * 3 for i in rows], pa.list_(pa.float32())),
+            "observation.images.top": pa.array([{"bytes": png(10 * i), "path": f"frame_{i}.png"} for i in rows]),
+            "timestamp": pa.array([i / 30 for i in range(n)], pa.float32()),
+            "frame_index": pa.array(list(range(n)), pa.int64()),
+            "episode_index": pa.array([ep] * n, pa.int64()),
+            "index": pa.array(list(rows), pa.int64()),
+            "task_index": pa.array([0] * n, pa.int64()),
+        }), tmp_path / f"data/chunk-000/file-{file:03d}.parquet")
+    pq.write_table(pa.table({"episode_index": [0, 1], "tasks": [["grasp"], ["grasp"]], "length": [3, 2],
+                             "data/chunk_index": [0, 0], "data/file_index": [0, 1],
+                             "dataset_from_index": [0, 3], "dataset_to_index": [3, 5]}),
+                   tmp_path / "meta/episodes/chunk-000/file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0], "__index_level_0__": ["grasp"]}), tmp_path / "meta/tasks.parquet")
+    ds = LeRobotDataset(tmp_path)
+    np.testing.assert_array_equal(ds.arrays["observation.state"][:, 0], np.arange(5))
+    np.testing.assert_array_equal(ds.episode_bounds(), [[0, 3], [3, 5]])
+    assert ds.task(4) == "grasp" and ds.image("observation.images.top", 4)[0, 0, 0] == 40

@@ -114,3 +114,20 @@ def test_existing_run_is_not_overwritten(data, tmp_path):
     with pytest.raises(RecipeError, match="already holds a run; pass --resume"):
         train("sim_pi0_small", data, run, TINY)
     assert (run / "final" / "model.safetensors").read_bytes() == before
+
+
+@pytest.mark.parametrize("extra, stages", [
+    (["variant=\"single_stream\""], ["stage2"]),  # tokens inside the expert, no L_phy: no stage 1
+    (["future_prediction=false"], ["stage2"]),  # no L_phy: nothing for stage 1 to align on
+    (["backbone=\"image\""], ["stage1", "stage2"]),
+])
+def test_ablation_switches_run_end_to_end(tmp_path, extra, stages):
+    from moss_core.policy import MossPolicy
+
+    root = write_synthetic(tmp_path / "syn", modalities=("tactile", "torque"), episodes=2, length=10,
+                           images=("observation.images.agentview",))
+    run = train("sim_pi0_small", root, tmp_path / "run", TINY + ["stage1.steps=1", "stage2.steps=1"] + extra)
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["stage"] for m in lines] == stages
+    policy = MossPolicy.from_checkpoint(run)
+    assert policy.model.config.variant == ("single_stream" if "single" in extra[0] else "moss")
