@@ -28,6 +28,8 @@ def test_overrides_are_typed_and_dotted():
     assert r.optimizer.betas == (0.8, 0.9)
     assert load_recipe("sim_pi0_small").stage2.steps != 500  # the shipped recipe is untouched
     assert parse_override("expert_overrides={horizon = 4}") == ("expert_overrides", {"horizon": 4})
+    assert parse_override('expert_overrides={"horizon": 4}') == ("expert_overrides", {"horizon": 4})  # JSON too
+    assert parse_override("expert=pi0") == ("expert", "pi0")
 
 
 @pytest.mark.parametrize("override, match", [

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import json
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -211,7 +212,7 @@ def apply_dict(recipe: Recipe, data: Mapping[str, Any], prefix: str = "") -> Non
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """``stage2.steps=500`` -> ("stage2.steps", 500); the value is read as TOML, else as a string."""
+    """``stage2.steps=500`` -> ("stage2.steps", 500); the value is read as TOML, then JSON, else as a string."""
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -220,7 +221,10 @@ def parse_override(text: str) -> tuple[str, Any]:
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw  # bare words: expert=pi0
+        try:
+            value = json.loads(raw)  # expert_overrides={"horizon": 8}
+        except ValueError:
+            value = raw  # bare words: expert=pi0
     return key, value
 
 
