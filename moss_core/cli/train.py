@@ -1,6 +1,6 @@
 """`moss train RECIPE --data DIR --out RUN_DIR [key=value ...]` and `moss train --resume RUN_DIR`.
 
-The same command runs under ``torchrun --nproc_per_node N -m moss_core.cli.app train ...``
+The same command runs under ``torchrun --nproc_per_node N -m moss_core.cli train ...``
 (DistributedDataParallel, or FSDP with ``distributed.strategy=fsdp``); rank 0 prints and writes.
 """
 

@@ -1,6 +1,6 @@
 """Distributed training under ``torchrun``: one process per device, each its own batch shard.
 
-Nothing here launches processes: ``torchrun --nproc_per_node N -m moss_core.cli.app train ...``
+Nothing here launches processes: ``torchrun --nproc_per_node N -m moss_core.cli train ...``
 (or any launcher that sets RANK / WORLD_SIZE / LOCAL_RANK / MASTER_ADDR / MASTER_PORT) does.
 With WORLD_SIZE unset or 1 everything is a no-op and the plain model trains.
 
