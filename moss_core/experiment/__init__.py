@@ -1,0 +1,1 @@
+"""Experiment statistics (stats) and report tables/plots (report) for evaluation results."""
