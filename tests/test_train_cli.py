@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import json
 
-import torch
 from typer.testing import CliRunner
 
 from moss_core.cli.app import app
 from moss_core.data.synthetic import write_synthetic
 
-torch.set_num_threads(1)
 TINY = ["expert_overrides={horizon = 4}", "batch_size=4", "log_every=1", "stage1.steps=1", "stage2.steps=2"]
 
 

@@ -6,12 +6,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import torch
 
 from moss_core.data.synthetic import write_synthetic
 from moss_core.recipe import train
 
-torch.set_num_threads(1)
 
 
 def test_stage1_phy_loss_falls(tmp_path):

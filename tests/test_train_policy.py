@@ -13,7 +13,6 @@ from moss_core.data.windows import WindowedDataset
 from moss_core.policy import MossPolicy
 from moss_core.recipe import train
 
-torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ from moss_core.data.synthetic import write_synthetic
 from moss_core.recipe import train
 from moss_core.recipe.schema import RecipeError
 
-torch.set_num_threads(1)
 OV = ["expert_overrides={horizon = 4}", "batch_size=4", "log_every=1", "checkpoint_every=3",
       "stage1.steps=4", "stage2.steps=5", "modality_dropout=0.3", "stage1.warmup=2", "stage2.warmup=2"]
 

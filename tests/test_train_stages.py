@@ -16,7 +16,6 @@ from moss_core.recipe import train
 from moss_core.recipe.runner import prepare
 from moss_core.recipe.schema import RecipeError, load_recipe
 
-torch.set_num_threads(1)  # 2 shared cores: one thread per process is several times faster
 TINY = ["expert_overrides={horizon = 4}", "batch_size=4", "log_every=1", "checkpoint_every=100"]
 
 

@@ -235,11 +235,13 @@ def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str 
         if (out / RUN_FILE).exists() or ckpt.list_checkpoints(out) or (out / "final").exists():
             raise RecipeError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
     ctx = dist_.setup(rec.device, rec.distributed.strategy, rec.distributed.backend)
+    threads = torch.get_num_threads()
     if rec.cpu_threads > 0 and ctx.device.type == "cpu":
         torch.set_num_threads(rec.cpu_threads)
     try:
         return _train(rec, data, out, ctx, state, max_steps, progress, on_log, on_end)
     finally:
+        torch.set_num_threads(threads)  # the caller's setting, also after an error
         dist_.teardown(ctx)
 
 
