@@ -157,3 +157,25 @@ def test_bad_input_names_the_problem(tmp_path):
         EpisodeRecorder(tmp_path / "x.rrd", {"torque": 7}, ["expert", "torque"])
     with pytest.raises(KeyError, match="no entity '/nope'"):
         read_series(tmp_path / "bad.rrd", "nope")
+
+
+@pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
+def test_real_model_capture_records(tmp_path, expert):
+    """A small model's captured attention and futures go in unchanged, in its own member order."""
+    import torch
+
+    from moss_core.builder import build_policy, example_batch
+
+    model = build_policy("franka", ("tactile", "torque"), expert=expert).eval()
+    s = model.sample(example_batch(model, 1, 8), generator=torch.Generator().manual_seed(0), capture=True)
+    att = torch.stack([a[0] for a in s.attention]).numpy()  # [L, N, M, M], as MossPolicy returns it
+    rec = EpisodeRecorder(tmp_path / "m.rrd", {"tactile": tactile.channel_names, "torque": 7}, s.members)
+    rec.log_prediction(3, s.actions[0].numpy(), {m: f[0].numpy() for m, f in s.futures.items()}, att)
+    rec.close()
+    a = s.members.index("action")
+    for m in ("tactile", "torque"):
+        steps, v = read_series(tmp_path / "m.rrd", f"attention/{m}/mean")
+        assert steps.tolist() == [3]
+        np.testing.assert_allclose(v[0, 0], att[:, :, a, s.members.index(m)].mean(), rtol=1e-5)
+        _, f = read_series(tmp_path / "m.rrd", f"physical/{m}/predicted/plan_0000")
+        np.testing.assert_allclose(f, s.futures[m][0].numpy(), rtol=1e-6)
