@@ -19,7 +19,8 @@ def _episode(path, members, seed=0):
     rng = np.random.default_rng(seed)
     M = len(members)
     rec = EpisodeRecorder(path, {"tactile": tactile.channel_names, "torque": 7}, members,
-                          action_names=[f"j{i}" for i in range(A)], fps=20, episode_name="synthetic")
+                          action_names=[f"j{i}" for i in range(A)], fps=20, episode_name="synthetic",
+                          flush_every=4)  # several column-wise flushes within the episode
     logged = {"obs": [], "plans": []}
     for step in range(15):
         obs = {"observation.tactile": rng.normal(size=30), "observation.torque": rng.normal(size=7),

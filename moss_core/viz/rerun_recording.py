@@ -86,6 +86,8 @@ class EpisodeRecorder:
                   ["vlm_prefix", "action", "tactile", "torque"]; must contain "action".
     action_names: names of the A action dims (default "a0".."a{A-1}").
     fps:          control rate, for the ``time`` timeline.
+    flush_every:  per-step scalars are written to the file every this many ``log_step`` calls
+                  (and at ``close()``); images, predictions and events are written at once.
 
         rec = EpisodeRecorder("out/ep0.rrd", {"torque": 7}, ["action", "torque"])
         rec.log_step(0, {"observation.torque": tau})
@@ -96,7 +98,7 @@ class EpisodeRecorder:
 
     def __init__(self, path: str | Path, modalities: Mapping[str, Sequence[str] | int],
                  member_names: Sequence[str], action_names: Sequence[str] | None = None,
-                 fps: float = 20.0, episode_name: str = ""):
+                 fps: float = 20.0, episode_name: str = "", flush_every: int = 100):
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
         self.path = Path(path)
@@ -119,6 +121,11 @@ class EpisodeRecorder:
         self.action_index = self.member_names.index("action")
         self.action_names = list(action_names) if action_names is not None else None
         self.num_plans = 0
+        self.flush_every = int(flush_every)
+        # per-step scalars are buffered and written column-wise (about 8x smaller files than one
+        # log call per value): entity -> (steps, rows of values)
+        self._buffer: dict[str, tuple[list[int], list[np.ndarray]]] = {}
+        self._buffered_steps = 0
         # member -> list of (step, per-layer mass [L]) for the z-scores written at close()
         self._attention: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._closed = False
@@ -158,6 +165,28 @@ class EpisodeRecorder:
         """x [..., d] -> [..., G] L2 norm per channel group."""
         return np.stack([np.linalg.norm(x[..., idx], axis=-1) for idx in self.groups[m].values()], axis=-1)
 
+    def _scalars(self, entity: str, step: int, values: Any) -> None:
+        steps, rows = self._buffer.setdefault(entity, ([], []))
+        steps.append(int(step))
+        rows.append(np.asarray(values, dtype=np.float64).reshape(-1))
+
+    def _send(self, entity: str, steps: Any, rows: np.ndarray) -> None:
+        """rows [R, C] at steps [R] as one column-wise chunk."""
+        rows = np.asarray(rows, dtype=np.float64)
+        rows = rows.reshape(len(rows), -1)
+        self.rec.send_columns(entity, indexes=self._indexes(np.asarray(steps, dtype=np.int64)),
+                              columns=rr.Scalars.columns(scalars=rows.reshape(-1)).partition([rows.shape[1]] * len(rows)))
+
+    def flush(self) -> None:
+        """Write the buffered per-step scalars."""
+        for entity, (steps, rows) in self._buffer.items():
+            widths = {r.size for r in rows}
+            if len(widths) != 1:
+                raise ValueError(f"{entity}: rows of different widths {sorted(widths)} within one episode")
+            self._send(entity, steps, np.stack(rows))
+        self._buffer.clear()
+        self._buffered_steps = 0
+
     # -- logging ------------------------------------------------------------------------------
     def log_step(self, step: int, obs: Mapping[str, Any], prediction: Any = None,
                  info: Mapping[str, Any] | None = None) -> None:
@@ -173,10 +202,10 @@ class EpisodeRecorder:
                 continue  # absent or failed sensor: nothing measured
             x = self._frame(m, obs[key], key).reshape(-1)
             for c, v in zip(ch, x):
-                self.rec.log(f"physical/{m}/measured/{_safe(c)}", rr.Scalars(float(v)))
+                self._scalars(f"physical/{m}/measured/{_safe(c)}", step, v)
             if self.groups[m]:
                 for g, v in zip(self.groups[m], self._group_norms(m, x)):
-                    self.rec.log(f"physical/{m}/measured_summary/{_safe(g)}_norm", rr.Scalars(float(v)))
+                    self._scalars(f"physical/{m}/measured_summary/{_safe(g)}_norm", step, v)
         for key, value in obs.items():
             if key.startswith("observation.images."):
                 img = np.asarray(value)
@@ -184,11 +213,14 @@ class EpisodeRecorder:
                     raise ValueError(f"{key}: expected a uint8 [h, w, 3] image, got {img.dtype} {img.shape}")
                 self.rec.log(f"camera/{_safe(key[len('observation.images.'):])}", rr.Image(img))
         if "observation.state" in obs:
-            self.rec.log("state", rr.Scalars(np.asarray(obs["observation.state"], dtype=np.float64).reshape(-1)))
+            self._scalars("state", step, obs["observation.state"])
         for key, value in (info or {}).items():
             v = np.asarray(value)
             if v.dtype.kind in "biuf" and v.size >= 1:
-                self.rec.log(f"info/{_safe(key)}", rr.Scalars(v.astype(np.float64).reshape(-1)))
+                self._scalars(f"info/{_safe(key)}", step, v)
+        self._buffered_steps += 1
+        if self._buffered_steps >= self.flush_every:
+            self.flush()
         if prediction is not None:
             self.log_prediction(step, prediction.actions, getattr(prediction, "futures", None) or {},
                                 getattr(prediction, "attention", None))
@@ -212,8 +244,7 @@ class EpisodeRecorder:
         names = self.action_names or [f"a{i}" for i in range(a.shape[1])]
         entity = f"action/predicted/{plan}"
         self.rec.log(entity, rr.SeriesLines(names=[f"{n} ({plan})" for n in names]), static=True)
-        self.rec.send_columns(entity, indexes=self._indexes(step + np.arange(a.shape[0])),
-                              columns=rr.Scalars.columns(scalars=a.reshape(-1)).partition([a.shape[1]] * a.shape[0]))
+        self._send(entity, step + np.arange(a.shape[0]), a)
 
         for m, fut in (futures or {}).items():
             if m not in self.channels:
@@ -224,14 +255,12 @@ class EpisodeRecorder:
             steps = step + 1 + np.arange(f.shape[0])  # m_{t+1..t+H}
             entity = f"physical/{m}/predicted/{plan}"
             self.rec.log(entity, rr.SeriesLines(names=[f"{c} ({plan})" for c in self.channels[m]]), static=True)
-            self.rec.send_columns(entity, indexes=self._indexes(steps),
-                                  columns=rr.Scalars.columns(scalars=f.reshape(-1)).partition([f.shape[1]] * f.shape[0]))
+            self._send(entity, steps, f)
             if self.groups[m]:
                 g = self._group_norms(m, f)  # [H, G]
                 entity = f"physical/{m}/predicted_summary/{plan}"
                 self.rec.log(entity, rr.SeriesLines(names=[f"|{n}| ({plan})" for n in self.groups[m]]), static=True)
-                self.rec.send_columns(entity, indexes=self._indexes(steps),
-                                      columns=rr.Scalars.columns(scalars=g.reshape(-1)).partition([g.shape[1]] * g.shape[0]))
+                self._send(entity, steps, g)
 
         if attention is not None:
             self._log_attention(step, attention)
@@ -253,8 +282,8 @@ class EpisodeRecorder:
                 continue
             per_layer = mass[:, j]  # [L]
             for l, v in enumerate(per_layer):
-                self.rec.log(f"attention/{_safe(member)}/layer_{l}", rr.Scalars(float(v)))
-            self.rec.log(f"attention/{_safe(member)}/mean", rr.Scalars(float(per_layer.mean())))
+                self._scalars(f"attention/{_safe(member)}/layer_{l}", step, v)
+            self._scalars(f"attention/{_safe(member)}/mean", step, per_layer.mean())
             self._attention.setdefault(member, []).append((step, per_layer.copy()))
 
     def log_event(self, step: int, kind: str, text: str = "") -> None:
@@ -275,8 +304,8 @@ class EpisodeRecorder:
             series = {f"layer_{l}": layers[:, l] for l in range(layers.shape[1])}
             series["mean"] = layers.mean(axis=1)
             for name, x in series.items():
-                self.rec.send_columns(f"attention_z/{_safe(member)}/{name}", indexes=self._indexes(steps),
-                                      columns=rr.Scalars.columns(scalars=standardise(x)))
+                self._send(f"attention_z/{_safe(member)}/{name}", steps, standardise(x))
+        self.flush()
         self.rec.flush(blocking=True)
         self.rec.disconnect()
         self._closed = True
