@@ -277,9 +277,10 @@ def test_extra_tokens_sit_between_future_and_action_tokens():
     noisy, tau = torch.randn(2, 16, 32), torch.tensor([0.5, 0.5])
     extra = torch.randn(2, 7, expert.width)
     plain, with_extra = action.embed(ctx, noisy, tau), action.embed(ctx, noisy, tau, extra=extra)
-    assert with_extra.x.shape[1] == 1 + 32 + 7 + 16
-    assert torch.equal(with_extra.x[:, 33:40], extra)
-    assert torch.equal(with_extra.x[:, :33], plain.x[:, :33]) and torch.equal(with_extra.x[:, 40:], plain.x[:, 33:])
+    k = 1 + expert.config.num_future_tokens  # state token + future tokens
+    assert with_extra.x.shape[1] == k + 7 + 16
+    assert torch.equal(with_extra.x[:, k:k + 7], extra)
+    assert torch.equal(with_extra.x[:, :k], plain.x[:, :k]) and torch.equal(with_extra.x[:, k + 7:], plain.x[:, k:])
 
 
 def test_mirror_past_only_pass():

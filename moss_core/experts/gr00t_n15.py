@@ -319,6 +319,7 @@ class GR00T_N15(ActionExpert):
         "small": GR00TConfig(
             cond_dim=64, hidden_size=128, num_layers=4, num_heads=4, head_dim=32, vl_layers=1, vl_heads=2,
             vl_head_dim=32, num_embodiments=2, max_seq_len=64, dropout=0.0,
+            num_future_tokens=8,  # 32 in the release; 8 keeps CPU training affordable
         ),
     }
     action_index = 0
