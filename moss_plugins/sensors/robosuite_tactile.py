@@ -6,6 +6,8 @@ shared among the pad's units with Gaussian weights on the distance from the cont
 unit (sigma = SIGMA m, weights sum to 1, so a unit's reading is a force in N).  Unit positions are
 laid out on the pad's contact face with trimesh (:func:`moss_plugins.sim.meshes.taxel_layout`).
 Channel order: index = (pad * 5 + unit) * 3 + axis, as in ``moss_plugins.modalities.tactile``.
+
+Readings are the mean over the control step's physics substeps (see SensorAdapter).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ SIGMA = 0.004
 
 
 class TactileSensor(SensorAdapter):
+    average_substeps = True
     dim = PADS * UNITS_PER_PAD * AXES
 
     def __init__(self, env) -> None:
@@ -29,6 +32,7 @@ class TactileSensor(SensorAdapter):
         self.reset()
 
     def reset(self) -> None:
+        super().reset()
         """Resolve pad geoms (ids change when robosuite rebuilds the model) and lay out the units."""
         sim = self.env.sim
         self.pads = [sim.model.geom_name2id(n) for n in PAD_GEOMS]
@@ -40,7 +44,7 @@ class TactileSensor(SensorAdapter):
             axis = int(np.argmax(np.abs(toward)))
             self.units.append(taxel_layout(sim.model.geom_size[p], axis, float(np.sign(toward[axis])), UNITS_PER_PAD))
 
-    def read(self) -> np.ndarray:
+    def sample(self) -> np.ndarray:
         m, d = self.env.sim.model._model, self.env.sim.data._data
         out = np.zeros((PADS, UNITS_PER_PAD, AXES))
         buf = np.zeros(6)

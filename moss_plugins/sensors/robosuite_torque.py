@@ -3,6 +3,8 @@
 robosuite 1.5 leaves ``robot.torques`` None; the torque the arm's motors apply is the
 actuator force of the arm's actuators (``sim.data.actuator_force``), i.e. the OSC command
 (including its gravity compensation) after clipping to the actuator limits.
+
+Readings are the mean over the control step's physics substeps (see SensorAdapter).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from moss_plugins.sim.sensing import SensorAdapter
 
 
 class TorqueSensor(SensorAdapter):
+    average_substeps = True
     dim = 7
 
     def __init__(self, env) -> None:
@@ -20,8 +23,9 @@ class TorqueSensor(SensorAdapter):
         self.reset()
 
     def reset(self) -> None:
+        super().reset()
         m = self.env.sim.model
         self.ids = [m.actuator_name2id(f"robot0_torq_j{j}") for j in range(1, self.dim + 1)]
 
-    def read(self) -> np.ndarray:
+    def sample(self) -> np.ndarray:
         return np.asarray(self.env.sim.data.actuator_force[self.ids], dtype=np.float32)

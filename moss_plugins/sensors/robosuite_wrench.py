@@ -3,6 +3,8 @@
 Sensors ``gripper0_right_force_ee`` / ``gripper0_right_torque_ee``, expressed in the sensor site
 frame.  The gripper's own weight shows as a bias (about -5 N in z with the gripper level); it is
 kept (a real wrist F/T reads it too) and the normaliser removes the mean.
+
+Readings are the mean over the control step's physics substeps (see SensorAdapter).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ FORCE, TORQUE = "gripper0_right_force_ee", "gripper0_right_torque_ee"
 
 
 class WrenchSensor(SensorAdapter):
+    average_substeps = True
     dim = 6
 
     def __init__(self, env) -> None:
@@ -22,6 +25,7 @@ class WrenchSensor(SensorAdapter):
         self.reset()
 
     def reset(self) -> None:
+        super().reset()
         m = self.env.sim.model
         self.slices = []
         for name in (FORCE, TORQUE):
@@ -29,6 +33,6 @@ class WrenchSensor(SensorAdapter):
             adr = int(m.sensor_adr[i])
             self.slices.append(slice(adr, adr + int(m.sensor_dim[i])))
 
-    def read(self) -> np.ndarray:
+    def sample(self) -> np.ndarray:
         data = self.env.sim.data.sensordata
         return np.concatenate([data[s] for s in self.slices]).astype(np.float32)

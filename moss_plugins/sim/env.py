@@ -76,6 +76,8 @@ class MossSimEnv(gym.Env):
             if adapter.dim != spec.dim:
                 raise ValueError(f"sensor adapter for '{name}' has dim {adapter.dim}, modality spec declares {spec.dim}")
             self.sensors[name] = adapter
+            if getattr(adapter, "average_substeps", False):
+                self.sim_env.substep_hooks.append(adapter.substep)
         box = lambda d: spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32)  # noqa: E731
         obs = {"observation.state": box(STATE_DIM), "observation.environment_state": box(ENV_STATE_DIM)}
         obs.update({spec.key: box(spec.dim) for spec in self.specs.values()})
@@ -126,7 +128,7 @@ class MossSimEnv(gym.Env):
         self.task.rng = self.np_random
         rs_obs = self.sim_env.reset()
         for adapter in self.sensors.values():
-            adapter.reset()
+            adapter.reset()  # also drops what the reset's settling substeps accumulated
         self._t = 0
         return self._observe(rs_obs), self._info(self.task.status(self.sim_env))
 

@@ -51,6 +51,7 @@ class MossTableEnv(ManipulationEnv):
 
     def __init__(self, task, control_freq: int = 20, render: bool = False, camera_size: int = 84, seed=None):
         self.task = task
+        self.substep_hooks: list = []  # called before every physics substep (sensor filters)
         self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
         super().__init__(
             robots="Panda",
@@ -91,6 +92,8 @@ class MossTableEnv(ManipulationEnv):
     def _pre_action(self, action, policy_step=False):
         super()._pre_action(action, policy_step)
         self.task.substep_update(self)  # every physics substep: forces the control-rate view would alias
+        for hook in self.substep_hooks:
+            hook()
 
     def _reset_internal(self):
         super()._reset_internal()

@@ -16,21 +16,43 @@ import numpy as np
 class SensorAdapter:
     """Reads one modality from a robosuite env.
 
-    dim:     channels per reading (must equal the modality spec's ``dim``).
-    reset(): called after each episode reset (clear filters, re-resolve ids).
-    read():  the current reading, ``np.ndarray [dim] float32``.
+    dim:      channels per reading (must equal the modality spec's ``dim``).
+    reset():  called after each episode reset (clear filters, re-resolve ids).
+    read():   the current reading, ``np.ndarray [dim] float32``.
+
+    Built-in adapters implement ``sample()`` (the instantaneous value) and set
+    ``average_substeps = True``: the env then calls ``substep()`` before every physics substep
+    and ``read()`` returns the mean over the control step, like a sensor with an anti-aliasing
+    low-pass at the control rate (contacts chatter faster than 20 Hz; a snapshot would alias).
+    A third-party adapter may just override ``read()``.
     """
 
     dim: int = 0
+    average_substeps: bool = False
 
     def __init__(self, env) -> None:
         self.env = env
+        self._sum: np.ndarray | None = None
+        self._count = 0
 
     def reset(self) -> None:
-        pass
+        self._sum, self._count = None, 0
+
+    def sample(self) -> np.ndarray:
+        raise NotImplementedError(f"{type(self).__name__} implements neither sample() nor read()")
+
+    def substep(self) -> None:
+        if self.average_substeps:
+            x = np.asarray(self.sample(), dtype=np.float64)
+            self._sum = x if self._sum is None else self._sum + x
+            self._count += 1
 
     def read(self) -> np.ndarray:
-        raise NotImplementedError
+        if self._count:
+            mean = self._sum / self._count
+            self._sum, self._count = None, 0
+            return mean.astype(np.float32)
+        return np.asarray(self.sample(), dtype=np.float32)
 
 
 def check_reading(name: str, value: np.ndarray, dim: int) -> np.ndarray:

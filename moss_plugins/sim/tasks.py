@@ -129,7 +129,7 @@ class SortByWeight(Task):
 
     def build_objects(self, env):
         self.block = BoxObject(name="block", size=[self.HALF] * 3, rgba=[0.8, 0.2, 0.2, 1.0], density=1000.0,
-                               friction=(1.5, 0.005, 0.0001))
+                               friction=(2.0, 0.005, 0.0001), solref=(0.004, 1.0))
         return [self.block]
 
     def setup_references(self, env):

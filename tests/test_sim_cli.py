@@ -1,0 +1,116 @@
+"""`moss collect` / `moss eval` and the reusable evaluate() loop."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from moss_core.cli.app import app
+from moss_core.data.lerobot import LeRobotDataset
+from moss_plugins.sim.env import MossSimEnv
+from moss_plugins.sim.evaluate import evaluate, wilson_interval
+from moss_plugins.sim.experts import make_expert
+
+runner = CliRunner()
+
+
+def test_collect_writes_a_readable_dataset(tmp_path):
+    out = tmp_path / "sort"
+    res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "2", "--out", str(out), "--seed", "4"])
+    assert res.exit_code == 0, res.output
+    ds = LeRobotDataset(out)
+    assert len(ds.episodes) == 2
+    for key, dim in (("observation.state", 9), ("observation.environment_state", 10), ("action", 7),
+                     ("observation.tactile", 30), ("observation.torque", 7), ("observation.wrench", 6)):
+        assert ds.arrays[key].shape[1:] == (dim,), key
+    assert ds.tasks == ["put the block on the left if it is light and on the right if it is heavy"]
+    ep = ds.episodes[0]
+    assert ep["success"] is True and ep["failure"] == "" and ep["seed"] == 4
+    assert json.loads(ep["hidden"])["mass"] in (0.1, 0.5)
+    n = ds.arrays["action"].shape[0]
+    assert n == sum(e["length"] for e in ds.episodes)
+    # append with the same schema adds episodes; without --append the folder is refused
+    res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out), "--append"])
+    assert res.exit_code == 0, res.output
+    assert len(LeRobotDataset(out).episodes) == 3
+    res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out)])
+    assert res.exit_code != 0 and "already holds a dataset" in res.output and "--append" in res.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["collect", "--task", "SortByWieght", "--episodes", "1", "--out", "x"], "did you mean 'SortByWeight'"),
+        (["collect", "--task", "BoardWipe", "--episodes", "0", "--out", "x"], "--episodes must be a positive int"),
+        (["eval", "nowhere", "--task", "BoardWipe"], "checkpoint nowhere does not exist"),
+        (["eval", ".", "--task", "Wipe", "--episodes", "2"], "known tasks"),
+        (["eval", ".", "--task", "BoardWipe", "--episodes", "-1"], "--episodes must be a positive int"),
+    ],
+)
+def test_bad_input_is_one_line_and_nonzero(args, message):
+    res = runner.invoke(app, args)
+    assert res.exit_code != 0
+    assert message in res.output
+    assert len([line for line in res.output.splitlines() if line.startswith("error:")]) == 1
+
+
+class ExpertChunkPolicy:
+    """Stand-in with MossPolicy's interface: the privileged expert's action, repeated over the chunk."""
+
+    def __init__(self, env, horizon=4):
+        self.env, self.horizon, self.calls, self.dead_seen = env, horizon, 0, []
+
+    def reset(self):
+        self.expert = make_expert(self.env)
+        self.expert.reset()
+
+    def predict_action(self, obs, dead=()):
+        self.calls += 1
+        self.dead_seen.append(tuple(dead))
+        assert isinstance(obs["task"], str) and obs["observation.state"].shape == (9,)
+        if "torque" in dead:
+            assert not obs["observation.torque"].any()  # a dead sensor reads zero
+        a = self.expert.act(obs)
+        return SimpleNamespace(actions=np.repeat(a[None], self.horizon, axis=0), futures={}, attention=None)
+
+
+def test_evaluate_runs_chunks_and_reports(monkeypatch):
+    import moss_plugins.sim.env as env_mod
+
+    holder = {}
+    real = env_mod.MossSimEnv
+
+    class Capturing(real):  # let the stand-in policy see the env evaluate() builds
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            holder["env"] = self
+            holder["policy"].env = self
+
+    monkeypatch.setattr(env_mod, "MossSimEnv", Capturing)
+    policy = ExpertChunkPolicy(env=None, horizon=4)
+    holder["policy"] = policy
+    res = evaluate(policy, "SortByWeight", episodes=2, seed=1000, n_action_steps=1, dead=("torque",))
+    assert res["episodes"] == 2 and res["successes"] == 2 and res["failures"] == {}
+    assert policy.calls == sum(r["steps"] for r in res["per_episode"])  # n_action_steps=1: one query per step
+    assert set(policy.dead_seen) == {("torque",)}
+    assert res["ci95"] == pytest.approx(list(wilson_interval(2, 2)))
+    json.dumps(res)  # JSON-able
+
+
+def test_evaluate_rejects_bad_input():
+    with pytest.raises(KeyError, match="known tasks"):
+        evaluate(None, "Nope", episodes=1)
+    with pytest.raises(ValueError, match="episodes must be a positive int"):
+        evaluate(None, "BoardWipe", episodes=0)
+
+
+def test_wilson_interval_properties():
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and 0.25 < hi < 0.35  # known value 0.2775
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(1 - hi) and lo < 0.5 < hi
+    assert wilson_interval(50, 100)[1] - wilson_interval(50, 100)[0] < hi - lo  # more data, narrower

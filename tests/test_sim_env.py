@@ -1,0 +1,97 @@
+"""The gymnasium side of the sim suite: check_env, registration, experts, leaks, failures."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import moss_plugins.sim  # noqa: F401  (registers moss/<Task>-v0)
+from moss_plugins.sim.env import MossSimEnv, make_task
+from moss_plugins.sim.experts import make_expert, run_expert
+from moss_plugins.sim.tasks import FAILURES, TASKS
+
+
+@pytest.fixture(scope="module", params=sorted(TASKS))
+def env(request):
+    e = MossSimEnv(request.param)
+    yield e
+    e.close()
+
+
+def test_check_env_passes(env):
+    check_env(env, skip_render_check=True)
+
+
+def test_expert_succeeds_and_info_is_complete(env):
+    for seed in (0, 1):
+        info = run_expert(env, seed=seed)
+        assert info["success"] and info["failure"] == "", (env.task_name, seed, info)
+        assert set(env.task.hidden_names) <= set(info["hidden"])
+        assert info["steps"] <= env.horizon <= 100
+
+
+def test_hidden_value_is_not_in_environment_state(env):
+    """Two episodes from one seed that differ only in the hidden value look the same at reset."""
+    obs_a, info_a = env.reset(seed=3)
+    name = env.task.hidden_names[0]
+    for other in range(4, 40):  # a seed whose hidden value differs
+        obs_b, info_b = env.reset(seed=other)
+        if info_b["hidden"][name] != info_a["hidden"][name]:
+            break
+    for key in ("observation.state", "observation.environment_state"):
+        # visible randomisation (<= 1 cm) differs between seeds; the hidden one must not add to it
+        assert np.abs(obs_a[key] - obs_b[key]).max() < 0.03, key
+
+
+def test_blind_expert_fails_when_it_guesses_wrong():
+    env = MossSimEnv("SortByWeight")
+    try:
+        for seed in range(6):
+            obs, info = env.reset(seed=seed)
+            ex = make_expert(env, blind=True, seed=[seed, 7919])
+            ex.reset()
+            for _ in range(env.horizon):
+                obs, _, term, trunc, info = env.step(ex.act(obs))
+                if term or trunc:
+                    break
+            guessed_heavy = ex.plan[-1].pos[1] < 0
+            truly_heavy = info["hidden"]["heavy"] > 0.5
+            assert info["success"] == (guessed_heavy == truly_heavy)
+            assert info["failure"] in FAILURES
+            if not info["success"]:
+                assert info["failure"] == "wrong_side"
+    finally:
+        env.close()
+
+
+def test_gym_make_by_id_and_by_module_path():
+    e1 = gym.make("moss/BoardWipe-v0")
+    e2 = gym.make("moss_plugins.sim:moss/BoardWipe-v0")
+    try:
+        o1, _ = e1.reset(seed=5)
+        o2, _ = e2.reset(seed=5)
+        for k in o1:
+            np.testing.assert_array_equal(o1[k], o2[k])
+    finally:
+        e1.close()
+        e2.close()
+
+
+def test_unknown_task_names_the_known_ones():
+    with pytest.raises(KeyError, match="known tasks: BoardWipe, FragileGrasp, SortByWeight.*did you mean 'SortByWeight'"):
+        make_task("SortByWieght")
+
+
+def test_rendered_frames_when_offscreen_gl_works():
+    try:
+        env = MossSimEnv("SortByWeight", render=True, camera_size=32)
+    except Exception as exc:  # no EGL / OSMesa on this machine
+        pytest.skip(f"offscreen rendering unavailable: {exc}")
+    try:
+        obs, _ = env.reset(seed=0)
+        img = obs["observation.images.agentview"]
+        assert img.shape == (32, 32, 3) and img.dtype == np.uint8 and img.std() > 1.0
+    finally:
+        env.close()
