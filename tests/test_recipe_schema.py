@@ -55,6 +55,7 @@ def test_stage_plan_switches():
     assert names(one) == [("joint", 8, True, True)]
     base = load_recipe("sim_pi0_small", ["stage1.steps=3", "stage2.steps=5", "variant=base"])
     assert names(base) == [("stage2", 5, True, True)] and base.modalities == []
-    assert names(two, phy=False) == [("stage2", 5, True, True)]  # no future prediction: nothing for stage 1
+    # no future prediction: stage 1 still trains only the streams (expert frozen), on L_act
+    assert names(two, phy=False) == [("stage1", 3, False, True), ("stage2", 5, True, True)]
     with pytest.raises(RecipeError, match="unknown recipe 'sim_gr00t_smal' \\(did you mean 'sim_gr00t_small'"):
         load_recipe("sim_gr00t_smal")

@@ -92,13 +92,16 @@ class Recipe:
 
         two-stage:  ("stage1", stage1, expert frozen, L_phy), ("stage2", stage2, all, L)
         one_stage:  ("joint", stage2 with steps = stage1.steps + stage2.steps, all, L)
-        base, or no L_phy to align on (future_prediction=False): stage 1 is skipped.
+        base:       stage 1 skipped (there is nothing new to align).
+        no L_phy (future_prediction=False, single_stream): stage 1 still trains only the new
+                    physical parameters with the expert frozen, on L_act, so the ablation
+                    changes one thing (the prediction objective) and keeps the step budget.
         """
         if self.one_stage:
             joint = dataclasses.replace(self.stage2, steps=self.stage1.steps + self.stage2.steps)
             return [("joint", joint, True, True)]
-        skip1 = self.variant == "base" or not has_phy or self.stage1.steps == 0
-        out = [] if skip1 else [("stage1", self.stage1, False, False)]
+        skip1 = self.variant == "base" or self.stage1.steps == 0
+        out = [] if skip1 else [("stage1", self.stage1, False, not has_phy)]
         return out + [("stage2", self.stage2, True, True)]
 
     def to_dict(self) -> dict[str, Any]:
