@@ -116,8 +116,10 @@ def test_existing_run_is_not_overwritten(data, tmp_path):
 
 
 @pytest.mark.parametrize("extra, stages", [
-    (["variant=\"single_stream\""], ["stage2"]),  # tokens inside the expert, no L_phy: no stage 1
-    (["future_prediction=false"], ["stage2"]),  # no L_phy: nothing for stage 1 to align on
+    # no L_phy (tokens inside the expert / no future prediction): stage 1 trains the new
+    # parameters on L_act with the expert frozen
+    (["variant=\"single_stream\""], ["stage1", "stage2"]),
+    (["future_prediction=false"], ["stage1", "stage2"]),
     (["backbone=\"image\""], ["stage1", "stage2"]),
 ])
 def test_ablation_switches_run_end_to_end(tmp_path, extra, stages):
