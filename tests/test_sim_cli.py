@@ -62,7 +62,10 @@ class ExpertChunkPolicy:
     """Stand-in with MossPolicy's interface: the privileged expert's action, repeated over the chunk."""
 
     def __init__(self, env, horizon=4):
-        self.env, self.horizon, self.calls, self.dead_seen = env, horizon, 0, []
+        self.env, self.horizon, self.calls, self.dead_seen, self.observed = env, horizon, 0, [], 0
+
+    def observe(self, obs, dead=()):
+        self.observed += 1
 
     def reset(self):
         self.expert = make_expert(self.env)
@@ -96,9 +99,15 @@ def test_evaluate_runs_chunks_and_reports(monkeypatch):
     res = evaluate(policy, "SortByWeight", episodes=2, seed=1000, n_action_steps=1, dead=("torque",))
     assert res["episodes"] == 2 and res["successes"] == 2 and res["failures"] == {}
     assert policy.calls == sum(r["steps"] for r in res["per_episode"])  # n_action_steps=1: one query per step
+    assert policy.observed == 0
     assert set(policy.dead_seen) == {("torque",)}
     assert res["ci95"] == pytest.approx(list(wilson_interval(2, 2)))
     json.dumps(res)  # JSON-able
+    # chunking: a query every 3 steps, the frames in between are observed; every frame is seen once
+    policy.calls = 0
+    res = evaluate(policy, "SortByWeight", episodes=1, seed=1000, n_action_steps=3)
+    steps = res["per_episode"][0]["steps"]
+    assert policy.calls == -(-steps // 3) and policy.calls + policy.observed == steps
 
 
 def test_evaluate_rejects_bad_input():

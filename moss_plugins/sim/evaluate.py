@@ -6,7 +6,9 @@
 
 ``policy`` follows MossPolicy's interface: ``reset()`` at episode start and
 ``predict_action(obs, dead=...) -> out`` with ``out.actions [H, A]``; the first
-``n_action_steps`` actions of each chunk are executed, then it re-plans.  ``obs`` is the env's
+``n_action_steps`` actions of each chunk are executed, then it re-plans.  The frames seen while
+a chunk executes are passed to ``policy.observe(obs, dead=...)`` (or MossPolicy's
+``build_batch``) when it has one, so its past sensor windows stay consecutive.  ``obs`` is the env's
 observation dict plus ``"task"`` (the instruction string).  ``dead`` marks sensors as failed
 (their stream is masked out and their reading zeroed); ``zero`` only zeroes the reading
 (the model still believes the sensor works).
@@ -46,19 +48,29 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
     for key in blank:
         if key not in env.observation_space.spaces:
             raise KeyError(f"cannot silence '{key}': the env observes {sorted(env.observation_space.spaces)}")
+    # frames executed between re-plans still enter the policy's past windows (they hold consecutive
+    # frames m_{t-H+1..t}, as in training): via observe(), else MossPolicy.build_batch()
+    observe = getattr(policy, "observe", None) or getattr(policy, "build_batch", None)
+
+    def frame_of(obs):
+        frame = {k: (np.zeros_like(v) if k in blank else v) for k, v in obs.items()}
+        frame["task"] = env.instruction
+        return frame
+
     obs, info = env.reset(seed=seed)
     policy.reset()
     steps, done = 0, False
     while not done:
-        frame = {k: (np.zeros_like(v) if k in blank else v) for k, v in obs.items()}
-        frame["task"] = env.instruction
-        chunk = np.asarray(policy.predict_action(frame, dead=tuple(dead)).actions)
-        for action in chunk[: max(1, n_action_steps)]:
+        chunk = np.asarray(policy.predict_action(frame_of(obs), dead=tuple(dead)).actions)
+        n = min(max(1, n_action_steps), len(chunk))
+        for j, action in enumerate(chunk[:n]):
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             if terminated or truncated:
                 done = True
                 break
+            if j < n - 1 and observe is not None:
+                observe(frame_of(obs), dead=tuple(dead))
     return {"seed": int(seed), "success": bool(info["success"]), "failure": info["failure"],
             "hidden": info["hidden"], "steps": steps}
 

@@ -180,3 +180,44 @@ def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None) -
             break
     info["steps"] = t + 1
     return info
+
+
+def success_rates(task: str, episodes: int, seed: int = 0, blind: bool = False) -> dict:
+    """Expert (or blind oracle-check) success over seeds seed..seed+episodes-1."""
+    env = MossSimEnv(task)
+    try:
+        infos = [run_expert(env, seed=s, blind=blind) for s in range(seed, seed + episodes)]
+    finally:
+        env.close()
+    fails: dict[str, int] = {}
+    for i in infos:
+        if not i["success"]:
+            fails[i["failure"]] = fails.get(i["failure"], 0) + 1
+    return {"task": task, "blind": blind, "episodes": episodes, "successes": sum(i["success"] for i in infos),
+            "failures": fails}
+
+
+def main(argv=None) -> None:
+    """python -m moss_plugins.sim.experts --episodes 50: expert and blind success per task."""
+    import argparse
+
+    from moss_plugins.sim.evaluate import wilson_interval
+    from moss_plugins.sim.tasks import TASKS
+
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    args = p.parse_args(argv)
+    print(f"{'task':<14} {'policy':<14} {'success':>9} {'95% CI':>13}  failures")
+    for task in args.tasks:
+        for blind in (False, True):
+            r = success_rates(task, args.episodes, args.seed, blind)
+            lo, hi = wilson_interval(r["successes"], r["episodes"])
+            name = "blind (oracle)" if blind else "expert"
+            print(f"{task:<14} {name:<14} {r['successes']:>4}/{r['episodes']:<4} {lo:6.0%}-{hi:4.0%}  {r['failures']}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
