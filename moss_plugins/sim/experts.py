@@ -142,6 +142,7 @@ class WipeExpert(WaypointExpert):
     """Closed fingers down to the (true or nominal) surface minus a press depth, then sweep +y."""
 
     PRESS = 0.002  # m commanded below the contact height: ~20 N with the task's compliant z gain
+    DESCENT = 0.0025  # m per control step while feeling for the board
     TIP = 0.0098  # the fingertips touch when the eef site is this far above the surface
 
     def make_plan(self):
@@ -150,10 +151,13 @@ class WipeExpert(WaypointExpert):
         top = TABLE_TOP_Z + h
         z = top + self.TIP - self.PRESS
         y0, y1 = task.MARKS_Y[0] - 0.035, task.MARKS_Y[-1] + 0.035  # stay clear of the board edge (0.16)
+        # fast only down to just above the highest possible board, then one slow constant-speed
+        # descent until contact: when the descent ends is what the wrench tells, nothing earlier does
+        clear = TABLE_TOP_Z + task.HEIGHTS[1] + 0.012
         return [
-            Waypoint(np.r_[START_X, y0, top + 0.03], CLOSE, tol=0.01),
-            Waypoint(np.r_[START_X, y0, top + 0.008], CLOSE, tol=0.003, speed=0.015),
-            Waypoint(np.r_[START_X, y0, z], CLOSE, tol=0.004, wait=3, speed=0.002),  # touch down slowly
+            Waypoint(np.r_[START_X, y0, clear + 0.02], CLOSE, tol=0.01),
+            Waypoint(np.r_[START_X, y0, clear], CLOSE, tol=0.003, speed=0.015),
+            Waypoint(np.r_[START_X, y0, z], CLOSE, tol=0.004, wait=3, speed=self.DESCENT),  # touch down slowly
             Waypoint(np.r_[START_X, y1, z], CLOSE, tol=0.01, speed=0.01),
             Waypoint(np.r_[START_X, y1, top + 0.05], CLOSE, tol=0.01),
         ]

@@ -39,10 +39,10 @@ class FinePandaGripper(PandaGripper):
 GRIPPER_MAPPING.setdefault("FinePandaGripper", FinePandaGripper)
 
 
-def controller_config(kp=OSC_KP) -> dict:
+def controller_config(kp=OSC_KP, damping=1.0) -> dict:
     cfg = copy.deepcopy(load_composite_controller_config(controller="BASIC", robot="Panda"))
     arm = cfg["body_parts"]["right"] if "right" in cfg["body_parts"] else cfg["body_parts"]["arms"]["right"]
-    arm.update(kp=list(kp), output_max=list(OSC_MAX_DELTA), output_min=[-x for x in OSC_MAX_DELTA])
+    arm.update(kp=list(kp), damping_ratio=np.asarray(damping, dtype=float), output_max=list(OSC_MAX_DELTA), output_min=[-x for x in OSC_MAX_DELTA])
     return cfg
 
 
@@ -55,7 +55,7 @@ class MossTableEnv(ManipulationEnv):
         self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
         super().__init__(
             robots="Panda",
-            controller_configs=controller_config(getattr(task, "osc_kp", OSC_KP)),
+            controller_configs=controller_config(getattr(task, "osc_kp", OSC_KP), getattr(task, "osc_damping", 1.0)),
             gripper_types="FinePandaGripper",
             initialization_noise=None,
             use_camera_obs=render,

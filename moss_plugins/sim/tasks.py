@@ -282,18 +282,22 @@ class BoardWipe(Task):
 
     name = "BoardWipe"
     instruction = "wipe the marks off the board with steady contact"
-    horizon = 80
+    horizon = 110
     hidden_names = ("height",)
-    HEIGHTS = (0.02, 0.06)  # board thickness range (m), uniform
-    NOMINAL = 0.04
+    HEIGHTS = (0.035, 0.05)  # board thickness range (m), uniform
+    NOMINAL = 0.0425  # drawn height, the middle of HEIGHTS
     HALF_XY = (0.08, 0.16)
     MARKS_Y = np.linspace(-0.1, 0.1, 5)
     MARK_RADIUS = 0.02
-    MIN_N, MAX_N = 3.0, 40.0
+    MIN_N, MAX_N = 3.0, 40.0  # control-step mean contact force (N)
+    SUSTAIN = 3  # control steps above MAX_N that fail the episode (a touch-down spike is tolerated)
     # compliant in z only (robosuite's default kp): with kp=1500 the task-space inertia makes the
     # arm ~6e4 N/m stiff in z, so a 1 mm press error would already exceed MAX_N; stiff in x, y so
     # the sweep keeps pace against friction
     osc_kp = (1500.0, 1500.0, 150.0, 300.0, 300.0, 300.0)
+    # (critically damped: with delta goals the free-space speed is kp * delta / kd, zeta 0.5 would
+    # double the feeling-for-the-board descent but bounces on contact past MAX_N)
+    osc_damping = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
     CENTRE_Z = 0.01  # board body centre above the table; boxes grow symmetrically about it
 
@@ -325,6 +329,7 @@ class BoardWipe(Task):
         self.peak_force = 0.0
         self.too_much = False
         self._force_sum, self._substeps = 0.0, 0
+        self._over = 0
         self._reset_gripper(env)
         env.sim.forward()
 
@@ -346,7 +351,8 @@ class BoardWipe(Task):
         f = self._force_sum / max(self._substeps, 1)
         self._force_sum, self._substeps = 0.0, 0
         self.peak_force = max(self.peak_force, f)
-        if f > self.MAX_N:
+        self._over = self._over + 1 if f > self.MAX_N else 0
+        if self._over >= self.SUSTAIN:  # pressing too hard, not the touch-down transient
             self.too_much = True
         if f >= self.MIN_N:
             y = env.eef_pos[1]
