@@ -100,7 +100,8 @@ class SortExpert(WaypointExpert):
 
 
 class FragileExpert(WaypointExpert):
-    """Closes the fingers to a target q = w + offset - squeeze, w the (true or nominal) half-width."""
+    """Closes the fingers to a target q = w + offset - squeeze, w the (true or guessed) half-width;
+    the grip command goes to HOLD once there, 1-2 steps after the pads touch."""
 
     SQUEEZE = 0.003  # m past contact: ~3 N with the 1000 N/m finger servo
 
@@ -115,7 +116,6 @@ class FragileExpert(WaypointExpert):
         grasp_z = pos[2] + 0.002
         up = grasp_z + 0.08
         dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + w + 0.006]
-        self.closing = False
         return [
             Waypoint(np.r_[pos[:2], grasp_z + 0.04], OPEN, tol=0.01),
             Waypoint(np.r_[pos[:2], grasp_z], OPEN, tol=0.004, speed=0.015),
