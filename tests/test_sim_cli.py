@@ -123,3 +123,19 @@ def test_wilson_interval_properties():
     lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(1 - hi) and lo < 0.5 < hi
     assert wilson_interval(50, 100)[1] - wilson_interval(50, 100)[0] < hi - lo  # more data, narrower
+
+
+def test_collect_train_eval_end_to_end(tmp_path):
+    """A real MossPolicy checkpoint (few steps, untrained) runs through `moss eval` to a results file."""
+    data, run, out = tmp_path / "data", tmp_path / "run", tmp_path / "res.json"
+    assert runner.invoke(app, ["collect", "--task", "BoardWipe", "--episodes", "2", "--out", str(data)]).exit_code == 0
+    res = runner.invoke(app, ["train", "sim_gr00t_small", "stage1.steps=2", "stage2.steps=2", "--data", str(data),
+                              "--out", str(run), "-q"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["eval", str(run), "--task", "BoardWipe", "--episodes", "1", "--out", str(out),
+                              "--dead", "torque", "--zero", "tactile"])
+    assert res.exit_code == 0, res.output
+    assert "95% Wilson CI" in res.output
+    r = json.loads(out.read_text())
+    assert r["episodes"] == 1 and r["settings"]["dead"] == ["torque"] and r["settings"]["zero"] == ["tactile"]
+    assert 0 < r["per_episode"][0]["steps"] <= 110
