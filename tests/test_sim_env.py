@@ -40,9 +40,10 @@ def test_hidden_value_is_not_in_environment_state(env):
         obs_b, info_b = env.reset(seed=other)
         if info_b["hidden"][name] != info_a["hidden"][name]:
             break
-    for key in ("observation.state", "observation.environment_state"):
-        # visible randomisation (<= 1 cm) differs between seeds; the hidden one must not add to it
-        assert np.abs(obs_a[key] - obs_b[key]).max() < 0.03, key
+    # the robot starts identically; the object's height and orientation must not depend on the hidden
+    # value (the egg's offset collision ellipsoid, the board's drawn pose); only xy is randomised
+    assert np.abs(obs_a["observation.state"] - obs_b["observation.state"]).max() < 1e-3
+    assert np.abs(obs_a["observation.environment_state"][2:7] - obs_b["observation.environment_state"][2:7]).max() < 2e-3
 
 
 def test_blind_expert_fails_when_it_guesses_wrong():

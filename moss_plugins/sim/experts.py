@@ -103,7 +103,7 @@ class FragileExpert(WaypointExpert):
     """Closes the fingers to a target q = w + offset - squeeze, w the (true or guessed) half-width;
     the grip command goes to HOLD once there, 1-2 steps after the pads touch."""
 
-    SQUEEZE = 0.003  # m past contact: ~3 N with the 1000 N/m finger servo
+    SQUEEZE = 0.0025  # m past contact: ~2-5 N with the 1000 N/m finger servo
 
     def make_plan(self):
         task: FragileGrasp = self.env.task
@@ -113,9 +113,11 @@ class FragileExpert(WaypointExpert):
         else:
             w = task.hidden["half_width"]
         self.q_target = w + PAD_CONTACT_OFFSET - self.SQUEEZE
-        grasp_z = pos[2] + 0.002
+        # one grasp height for every egg (the body sits at one height; the egg's equator is w - NOMINAL
+        # above it, +-5 mm): a little low, so the pads meet the small eggs above and the large below it
+        grasp_z = pos[2] - 0.004
         up = grasp_z + 0.08
-        dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + w + 0.006]
+        dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + task.NOMINAL + 0.012]  # body height is w-independent
         return [
             Waypoint(np.r_[pos[:2], grasp_z + 0.04], OPEN, tol=0.01),
             Waypoint(np.r_[pos[:2], grasp_z], OPEN, tol=0.004, speed=0.015),

@@ -104,7 +104,9 @@ class Task:
         m._model.geom_aabb[gid] = np.r_[0.0, 0.0, 0.0, size]
         m.geom_rbound[gid] = float(np.linalg.norm(size)) if m.geom_type[gid] == 6 else float(size.max())
         if pos is not None:
-            m.geom_pos[gid] = pos
+            m._model.geom_pos[gid] = pos
+            # a geom compiled at its body's frame is flagged "same frame" and its offset ignored
+            m._model.geom_sameframe[gid] = 0  # mjSAMEFRAME_NONE
 
     def _reset_gripper(self, env) -> None:
         env.robot.gripper["right"].current_action = np.zeros(2)  # robosuite keeps it across soft resets
@@ -179,7 +181,8 @@ def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -
     mesh = egg_mesh(radius=visual_radius, height_ratio=length_ratio)
     stl = export_stl(mesh, "egg")
     hz = (mesh.bounds[1, 2] - mesh.bounds[0, 2]) / 2
-    big = (max_half_width * length_ratio, max_half_width, max_half_width)
+    # z also covers the runtime offset (w - visual_radius) that keeps the egg's body at one height
+    big = (max_half_width * length_ratio, max_half_width, 2 * max_half_width - visual_radius)
     xml = f"""<mujoco model="egg">
   <asset><mesh file="{stl}" name="egg_mesh"/></asset>
   <worldbody><body><body name="object">
@@ -216,7 +219,7 @@ class FragileGrasp(Task):
     instruction = "pick up the egg gently and place it on the dish"
     horizon = 100
     hidden_names = ("half_width",)
-    SIZES = ((0.017, 0.019), (0.029, 0.031))  # half-width ranges (m): small, large
+    SIZES = ((0.019, 0.021), (0.027, 0.029))  # half-width ranges (m): small, large
     NOMINAL = 0.024
     LENGTH_RATIO = 1.3
     BREAK_N = 8.0
@@ -236,15 +239,18 @@ class FragileGrasp(Task):
         self.egg_geoms = self._object_geoms(env, self.egg)
         self.collision_geom = env.sim.model.geom_name2id(self.egg.contact_geoms[0])
         self.dish_geoms = self._object_geoms(env, self.dish)
+        self.table_geom = env.sim.model.geom_name2id("table_collision")
 
     def reset_scene(self, env):
         large = bool(self.rng.integers(2))
         w = float(self.rng.uniform(*self.SIZES[int(large)]))
         self.hidden = {"half_width": w, "large": float(large)}
         # ellipsoid semi-axes: x long, y across the pads, z
-        self._resize_geom(env, self.collision_geom, [w * self.LENGTH_RATIO, w, w])
+        # offset the collision ellipsoid by (w - NOMINAL) so that, resting on the table, the egg's body
+        # (and the drawn nominal mesh) sits at the same height whatever w: its z would give w away
+        self._resize_geom(env, self.collision_geom, [w * self.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - self.NOMINAL])
         xy = self.rng.uniform(-0.005, 0.005, size=2)
-        self._set_free_pose(env, self.egg.joints[0], [START_X + xy[0], EGG_Y + xy[1], TABLE_TOP_Z + w + 0.001])
+        self._set_free_pose(env, self.egg.joints[0], [START_X + xy[0], EGG_Y + xy[1], TABLE_TOP_Z + self.NOMINAL + 0.001])
         self.broken = False
         self.peak_force = 0.0
         self._reset_gripper(env)
@@ -260,14 +266,15 @@ class FragileGrasp(Task):
         if self.broken:
             return Status(failure="broken", done=True)
         pos, _ = self.object_pose(env)
-        w = self.hidden["half_width"]
         touching_gripper = np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.egg_geoms)) > 1e-6
-        low = pos[2] < TABLE_TOP_Z + 0.008 + w + 0.005
-        if low and not touching_gripper:
-            if np.linalg.norm(pos[:2] - self.DISH_XY) < self.DISH_RADIUS and pos[2] > TABLE_TOP_Z + w + 0.004:
-                return Status(success=True, done=True)
-            if np.linalg.norm(pos[:2] - np.array([START_X, EGG_Y])) > 0.04:
-                return Status(failure="dropped", done=True)
+        if touching_gripper:
+            return Status()
+        # contacts, not heights: the egg's body height depends on how the offset ellipsoid has rolled
+        if np.linalg.norm(env.contact_force(self.egg_geoms, self.dish_geoms)) > 1e-6:
+            return Status(success=True, done=True)
+        on_table = np.linalg.norm(env.contact_force(self.egg_geoms, {self.table_geom})) > 1e-6
+        if on_table and np.linalg.norm(pos[:2] - np.array([START_X, EGG_Y])) > 0.04:  # landed off the dish
+            return Status(failure="dropped", done=True)
         return Status()
 
 
