@@ -209,7 +209,8 @@ EGG_Y = -0.04
 class FragileGrasp(Task):
     """Pick the egg (lying on its side, long axis along x) and place it on the dish, unbroken.
 
-    Hidden: the egg's half-width w (small or large); the pads squeeze across y.  The egg
+    Hidden: the egg's half-width w (small or large); the pads squeeze across y.  The collision
+    ellipsoid sits (w - NOMINAL) above the body origin, so the body rests at one height for every w.  The egg
     breaks when the mean pad normal force exceeds BREAK_N.  The finger servo pushes
     ~1000 N/m x (w - command), so squeezing to a command fit for the other size either never
     touches (small egg: dropped) or cracks it (large egg: broken).
@@ -311,8 +312,8 @@ class BoardWipe(Task):
     def build_objects(self, env):
         hx, hy = self.HALF_XY
         # The collision box is compiled at the largest height (MuJoCo builds bounding volumes at
-        # compile time, so geoms may only shrink at runtime) and resized about the body centre: a
-        # static body's geom offsets are not re-applied at runtime, sizes are.  The box floating
+        # compile time, so geoms may only shrink at runtime) and resized about the body centre, so no
+        # geom offset has to change at runtime.  The box floating
         # above the table for thin boards does not matter, the board is welded to the world.
         # The visual box is set to the nominal height once, after compiling.
         self.board = BoxObject(name="board", size=[hx, hy, self.HEIGHTS[1] - self.CENTRE_Z], rgba=[0.6, 0.6, 0.55, 1],
