@@ -1,0 +1,327 @@
+"""`moss experiment CONFIG`: the paper's tables re-run in simulation, resumable.
+
+    collect  -> OUT/data                      (scripted experts, all tasks, one LeRobot dataset)
+    pretrain -> OUT/runs/pretrain_<expert>    (base policy: backbone + expert, no streams)
+    finetune -> OUT/runs/<variant>_s<seed>    (every variant, init_from the pretrained base)
+    evaluate -> OUT/results/<row>__s<seed>__<task>.json   (held-out seeds)
+    report   -> OUT/results.md, results.json, plots/*.png, recordings/*.rrd
+
+Every job writes its output atomically and is skipped when the output exists, so re-running
+the same command resumes: a half-finished training run continues from its last checkpoint.
+Jobs of one phase run in ``workers`` processes (one torch thread each).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from rich.console import Console
+
+console = Console()
+
+KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "pretrain", "finetune", "eval", "experts",
+             "variants", "tables", "quick"}
+VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions", "one_stage", "future_prediction",
+                "modality_dropout", "shared_tau", "lambda_phy"}
+
+
+class ExperimentError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    expert: str
+    variant: str = "moss"
+    modalities: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = (0,)
+    conditions: tuple[str, ...] = ()
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+    def run_name(self, seed: int) -> str:
+        return f"{self.name}_s{seed}"
+
+
+@dataclass
+class Experiment:
+    config: dict[str, Any]
+    out: Path
+    variants: list[Variant]
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.config["tasks"])
+
+    @property
+    def workers(self) -> int:
+        return int(self.config.get("workers", 2))
+
+
+# ---------------------------------------------------------------------------------- config
+def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> Experiment:
+    path = Path(path)
+    if not path.is_file():
+        from recipes import path as recipe_path
+
+        path = recipe_path(path)
+    cfg = tomllib.loads(path.read_text())
+    unknown = set(cfg) - KNOWN_TOP
+    if unknown:
+        raise ExperimentError(f"{path}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(KNOWN_TOP))}")
+    cfg = copy.deepcopy(cfg)
+    keep_variants, quick_seeds = None, None
+    if quick:
+        for key, value in cfg.get("quick", {}).items():
+            if key == "variants":
+                keep_variants = list(value)
+            elif key == "seeds":
+                quick_seeds = tuple(value)
+            elif "." in key:
+                section, name = key.split(".", 1)
+                cfg.setdefault(section, {})[name] = value
+            else:
+                cfg[key] = value
+    variants = []
+    for raw in cfg.get("variants", []):
+        unknown = set(raw) - VARIANT_KEYS
+        if unknown:
+            raise ExperimentError(f"variant {raw.get('name', '?')}: unknown key(s) {sorted(unknown)}; "
+                                  f"known: {', '.join(sorted(VARIANT_KEYS))}")
+        if raw["expert"] not in cfg.get("experts", {}):
+            raise ExperimentError(f"variant {raw['name']}: expert '{raw['expert']}' has no [experts.{raw['expert']}] recipe")
+        v = Variant(
+            name=raw["name"], expert=raw["expert"], variant=raw.get("variant", "moss"),
+            modalities=tuple(raw.get("modalities", ())), seeds=tuple(raw.get("seeds", (0,))),
+            conditions=tuple(raw.get("conditions", ())),
+            overrides={k: raw[k] for k in raw if k not in {"name", "expert", "variant", "modalities", "seeds", "conditions"}},
+        )
+        if quick_seeds is not None:
+            v = Variant(v.name, v.expert, v.variant, v.modalities, quick_seeds[: len(v.seeds)] or quick_seeds,
+                        v.conditions, v.overrides)
+        if keep_variants is None or v.name in keep_variants:
+            variants.append(v)
+    names = [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise ExperimentError(f"duplicate variant names in {path}")
+    for cond in (c for v in variants for c in v.conditions):
+        kind, _, mod = cond.partition(":")
+        if kind not in ("dead", "zero") or not mod:
+            raise ExperimentError(f"condition '{cond}' must be 'dead:<modality>' or 'zero:<modality>'")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiment.toml").write_text(path.read_text())  # the run's config, kept beside its results
+    (out / "experiment.resolved.json").write_text(json.dumps({"quick": quick, "config": cfg}, indent=2, default=str))
+    return Experiment(cfg, out, variants)
+
+
+# ---------------------------------------------------------------------------------- jobs
+def _worker_init() -> None:
+    import logging
+
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # robosuite warns per env about controller parts a Panda does not have; keep the bar readable
+    from robosuite.utils.log_utils import ROBOSUITE_DEFAULT_LOGGER
+
+    ROBOSUITE_DEFAULT_LOGGER.setLevel(logging.ERROR)
+
+
+def collect_job(tasks: list[str], episodes: int, seed: int, out: str) -> dict[str, Any]:
+    """All tasks into one dataset (appending task after task); skipped tasks already there."""
+    from moss_plugins.sim.collect import collect
+
+    summary = {}
+    done_file = Path(out + ".tasks.json")
+    done = json.loads(done_file.read_text()) if done_file.exists() else {}
+    for i, task in enumerate(tasks):
+        if task in done:
+            summary[task] = done[task]
+            continue
+        result = collect(task, episodes, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists())
+        done[task] = summary[task] = result
+        done_file.write_text(json.dumps(done, indent=2, default=str))
+    return summary
+
+
+def train_job(recipe: str, data: str, out: str, overrides: dict[str, Any]) -> str:
+    """One training run; resumes a run directory that holds checkpoints but no final/."""
+    from moss_core.recipe import train
+
+    out_p = Path(out)
+    if (out_p / "final").exists():
+        return out
+    resume = out_p.exists() and any(out_p.iterdir())
+    train(recipe if not resume else None, data if not resume else None, out,
+          [f"{k}={json.dumps(v)}" for k, v in overrides.items()] if not resume else None, resume=resume)
+    return out
+
+
+def eval_job(checkpoint: str, task: str, episodes: int, seed: int, n_action_steps: int, condition: str,
+             out: str, rerun: str | None = None) -> dict[str, Any]:
+    from moss_core.policy import MossPolicy
+    from moss_plugins.sim.evaluate import evaluate
+
+    kind, _, mod = condition.partition(":")
+    dead, zero = ((mod,) if kind == "dead" else ()), ((mod,) if kind == "zero" else ())
+    policy = MossPolicy.from_checkpoint(checkpoint)
+    if rerun is not None:
+        from moss_plugins.sim.recording import record_episode
+
+        result = record_episode(policy, task, seed, rerun, n_action_steps, dead, zero)
+    else:
+        result = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero)
+    tmp = Path(out + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=str))
+    os.replace(tmp, out)
+    return result
+
+
+# ---------------------------------------------------------------------------------- phases
+def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: str) -> dict[str, Any]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    results: dict[str, Any] = {}
+    if not jobs:
+        return results
+    with Progress(TextColumn(f"[bold]{what}[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.description}"), console=console) as bar:
+        task = bar.add_task("", total=len(jobs))
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+            futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
+            for fut in as_completed(futures):
+                name = futures[fut]
+                try:
+                    results[name] = fut.result()
+                except Exception as exc:  # one failed job must not lose the others' work
+                    results[name] = exc
+                    console.print(f"[red]{what} job {name} failed:[/] {type(exc).__name__}: {exc}")
+                bar.update(task, advance=1, description=name)
+    return results
+
+
+def run_experiment(exp: Experiment) -> Path:
+    cfg, out = exp.config, exp.out
+    timings: dict[str, float] = json.loads((out / "timings.json").read_text()) if (out / "timings.json").exists() else {}
+
+    def phase(name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        result = fn()
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        (out / "timings.json").write_text(json.dumps(timings, indent=2))
+        return result
+
+    data = out / "data"
+    c = cfg["collect"]
+    console.rule("collect")
+    phase("collect", lambda: _run_parallel(
+        [] if (data / "meta" / "info.json").exists() and Path(str(data) + ".tasks.json").exists()
+        and set(json.loads(Path(str(data) + ".tasks.json").read_text())) >= set(exp.tasks)
+        else [("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))],
+        1, "collect"))
+
+    experts = sorted({v.expert for v in exp.variants})
+    pre = cfg["pretrain"]
+    console.rule("pretrain base policies")
+    phase("pretrain", lambda: _run_parallel(
+        [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
+          {"variant": "base", "modalities": [], "stage2.steps": int(pre["steps"]),
+           "stage2.lr": float(pre.get("lr", 1e-3)), "seed": 0}))
+         for e in experts], exp.workers, "pretrain"))
+
+    ft = cfg["finetune"]
+    jobs = []
+    for v in exp.variants:
+        for seed in v.seeds:
+            overrides = {"variant": v.variant, "modalities": list(v.modalities), "seed": seed,
+                         "stage1.steps": int(ft["stage1_steps"]), "stage2.steps": int(ft["stage2_steps"]),
+                         "init_from": str(out / "runs" / f"pretrain_{v.expert}" / "final"), **v.overrides}
+            jobs.append((v.run_name(seed), train_job,
+                         (cfg["experts"][v.expert]["recipe"], str(data), str(out / "runs" / v.run_name(seed)), overrides)))
+    console.rule(f"fine-tune {len(jobs)} runs")
+    phase("finetune", lambda: _run_parallel(jobs, exp.workers, "fine-tune"))
+
+    ev = cfg["eval"]
+    results_dir = out / "results"
+    results_dir.mkdir(exist_ok=True)
+    (out / "recordings").mkdir(exist_ok=True)
+    jobs = []
+    for v in exp.variants:
+        for k, seed in enumerate(v.seeds):
+            conditions = [""] + (list(v.conditions) if k == 0 else [])  # sensor failures: first seed
+            for cond in conditions:
+                row = v.name + (f"@{cond}" if cond else "")
+                for task in exp.tasks:
+                    target = results_dir / f"{row.replace(':', '-')}__s{seed}__{task}.json"
+                    if target.exists():
+                        continue
+                    jobs.append((f"{row} s{seed} {task}", eval_job,
+                                 (str(out / "runs" / v.run_name(seed) / "final"), task, int(ev["episodes"]),
+                                  int(ev["seed"]), int(ev.get("n_action_steps", 8)), cond, str(target))))
+    for name in ev.get("record", []):
+        for v in (v for v in exp.variants if v.name == name):
+            for task in exp.tasks:
+                rrd = out / "recordings" / f"{v.name}__{task}.rrd"
+                if not rrd.exists():
+                    jobs.append((f"record {v.name} {task}", eval_job,
+                                 (str(out / "runs" / v.run_name(v.seeds[0]) / "final"), task, 1, int(ev["seed"]),
+                                  int(ev.get("n_action_steps", 8)), "", str(rrd) + ".json", str(rrd))))
+    console.rule(f"evaluate {len(jobs)} jobs")
+    phase("evaluate", lambda: _run_parallel(jobs, exp.workers, "evaluate"))
+
+    console.rule("report")
+    return phase("report", lambda: write_report(exp, timings))
+
+
+def collect_results(exp: Experiment):
+    """Every results/<row>__s<seed>__<task>.json as EvalResult rows."""
+    from moss_core.experiment.report import EvalResult
+
+    experts = {v.name: v.expert for v in exp.variants}
+    rows = []
+    for f in sorted((exp.out / "results").glob("*.json")):
+        row, seed, task = f.stem.split("__")
+        variant, _, cond = row.partition("@")
+        if variant not in experts:
+            continue
+        r = json.loads(f.read_text())
+        rows.append(EvalResult(variant=variant, expert=experts[variant], task=task, seed=int(seed[1:]),
+                               successes=int(r["successes"]), episodes=int(r["episodes"]),
+                               failures=dict(r.get("failures", {})), condition=cond.replace("-", ":", 1)))
+    return rows
+
+
+def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
+    """One Markdown report per [[tables]] entry, stitched into OUT/results.md (+ JSON, PNGs)."""
+    from moss_core.experiment.report import save_results
+    from moss_core.experiment.report import write_report as write_table
+
+    rows = collect_results(exp)
+    save_results(exp.out / "results.json", rows, {"experiment": exp.config.get("name", ""), "timings_s": timings})
+    parts = [f"# {exp.config.get('name', 'experiment')}: results\n"]
+    for i, table in enumerate(exp.config.get("tables", [])):
+        wanted = [(r.partition("@")[0], r.partition("@")[2]) for r in table["rows"]]
+        subset = [r for r in rows if (r.variant, r.condition) in wanted]
+        if not subset:
+            continue
+        order = {key: k for k, key in enumerate(wanted)}
+        subset.sort(key=lambda r: (order[(r.variant, r.condition)], r.task, r.seed))
+        folder = exp.out / "tables" / f"{i}_{''.join(c if c.isalnum() else '_' for c in table['title'].lower())[:40]}"
+        paths = write_table(subset, folder, table.get("reference"), table["title"])
+        body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
+        parts.append(body)
+    parts.append("## Wall time per phase\n\n| phase | minutes |\n|---|---|\n"
+                 + "".join(f"| {k} | {v / 60:.1f} |\n" for k, v in timings.items()))
+    report = exp.out / "results.md"
+    report.write_text("\n".join(parts))
+    return report

@@ -1,0 +1,71 @@
+"""`moss experiment` end to end on a tiny setting: every phase runs, the files it promises are
+produced and well-formed, a re-run resumes without redoing work, and the rerun recording
+read back holds the attention and prediction entities.  (Numbers are not checked here.)"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CONFIG = Path(__file__).parent / "data" / "experiment_tiny.toml"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp") / "out"
+    r = subprocess.run([sys.executable, "-m", "moss_core.cli", "experiment", str(CONFIG), "--out", str(out)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return out, r
+
+
+def test_every_phase_writes_its_files(run):
+    out, _ = run
+    from moss_core.data.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(out / "data")
+    assert len({ds.task(i) for i in range(len(ds))}) == 2  # both tasks in one consolidated dataset
+    assert len(ds.episode_bounds()) == 4
+    for name in ("pretrain_gr00t_n15", "pretrain_pi0", "base_s0", "base_s1", "moss_tt_s0", "pi0_moss_torque_s0"):
+        assert (out / "runs" / name / "final" / "model.safetensors").is_file(), name
+    results = sorted(p.name for p in (out / "results").glob("*.json"))
+    assert len(results) == 2 * (2 + 1 + 1 + 1)  # tasks x (base s0,s1 + moss + moss@dead + pi0)
+    for p in (out / "results").glob("*.json"):
+        r = json.loads(p.read_text())
+        assert r["episodes"] == 2 and 0 <= r["successes"] <= 2 and len(r["ci95"]) == 2
+    summary = json.loads((out / "results.json").read_text())
+    assert summary["format"] == "moss.results/1" and len(summary["rows"]) == len(results)
+    md = (out / "results.md").read_text()
+    assert "| base (ref) |" in md and "dead:torque" in md and "Wall time per phase" in md
+    for png in out.glob("tables/*/success.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    timings = json.loads((out / "timings.json").read_text())
+    assert set(timings) == {"collect", "pretrain", "finetune", "evaluate", "report"}
+
+
+def test_rerun_recording_has_attention_and_predictions(run):
+    out, _ = run
+    from moss_core.viz.rerun_recording import entities, read_series
+
+    rrd = out / "recordings" / "moss_tt__SortByWeight.rrd"
+    names = entities(rrd)
+    assert "/attention/tactile/mean" in names and "/attention/torque/layer_0" in names
+    assert "/attention_z/torque/mean" in names
+    assert any(n.startswith("/physical/torque/predicted/plan_") for n in names)
+    assert any(n.startswith("/physical/tactile/measured/") for n in names)
+    steps, z = read_series(rrd, "attention_z/torque/mean")
+    assert len(steps) >= 2 and np.all(np.isfinite(z))
+
+
+def test_rerun_resumes_without_redoing_work(run):
+    out, _ = run
+    before = {p: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
+    final = (out / "runs" / "moss_tt_s0" / "final" / "model.safetensors").stat().st_mtime_ns
+    r = subprocess.run([sys.executable, "-m", "moss_core.cli", "experiment", str(CONFIG), "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert {p: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")} == before
+    assert (out / "runs" / "moss_tt_s0" / "final" / "model.safetensors").stat().st_mtime_ns == final
