@@ -132,9 +132,14 @@ def test_collect_train_eval_end_to_end(tmp_path):
     res = runner.invoke(app, ["train", "sim_gr00t_small", "stage1.steps=2", "stage2.steps=2", "--data", str(data),
                               "--out", str(run), "-q"])
     assert res.exit_code == 0, res.output
+    rrd = tmp_path / "ep.rrd"
     res = runner.invoke(app, ["eval", str(run), "--task", "BoardWipe", "--episodes", "1", "--out", str(out),
-                              "--dead", "torque", "--zero", "tactile"])
+                              "--dead", "torque", "--zero", "tactile", "--rerun", str(rrd)])
     assert res.exit_code == 0, res.output
+    from moss_core.viz.rerun_recording import entities
+
+    names = entities(rrd)  # read back with rerun's own dataframe reader
+    assert "/attention/tactile/mean" in names and any(n.startswith("/physical/torque/predicted/") for n in names)
     assert "95% Wilson CI" in res.output
     r = json.loads(out.read_text())
     assert r["episodes"] == 1 and r["settings"]["dead"] == ["torque"] and r["settings"]["zero"] == ["tactile"]

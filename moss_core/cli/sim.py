@@ -83,6 +83,8 @@ def register(app: typer.Typer) -> None:
         dead: List[str] = typer.Option([], "--dead", help="sensor treated as failed (stream masked, reading zeroed)"),
         zero: List[str] = typer.Option([], "--zero", help="sensor whose reading is zeroed (stream kept)"),
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
+        rerun: Optional[Path] = typer.Option(None, "--rerun", help="also record the first episode (seed --seed) "
+                                             "to this .rrd: signals, predicted futures, attention, events"),
     ) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
         _check_task(task)
@@ -124,3 +126,10 @@ def register(app: typer.Typer) -> None:
             tmp.write_text(json.dumps(res, indent=2))
             tmp.replace(out)
             typer.echo(f"results written to {out}")
+        if rerun is not None:
+            from moss_core.policy import MossPolicy
+            from moss_plugins.sim.recording import record_episode
+
+            rec = record_episode(MossPolicy.from_checkpoint(checkpoint), task, seed, rerun, n_action_steps, dead, zero)
+            typer.echo(f"recording of seed {seed} ({'success' if rec['success'] else rec['failure']}) written to "
+                       f"{rerun}; open it with: rerun {rerun}")
