@@ -69,3 +69,16 @@ def test_rerun_resumes_without_redoing_work(run):
     assert r.returncode == 0, r.stderr[-2000:]
     assert {p: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")} == before
     assert (out / "runs" / "moss_tt_s0" / "final" / "model.safetensors").stat().st_mtime_ns == final
+
+
+def test_quick_settings_override_single_keys_of_a_section(tmp_path):
+    from moss_core.experiment.runner import load_experiment
+
+    full = load_experiment("recipes/sim_table1.toml", tmp_path / "full")
+    quick = load_experiment("recipes/sim_table1.toml", tmp_path / "quick", quick=True)
+    assert quick.config["eval"]["episodes"] < full.config["eval"]["episodes"]
+    assert quick.config["eval"]["seed"] == full.config["eval"]["seed"]  # the rest of [eval] stays
+    assert {v.name for v in quick.variants} < {v.name for v in full.variants}
+    assert all(v.seeds == (0,) for v in quick.variants)
+    headline = {v.name: v for v in full.variants}
+    assert headline["base"].seeds == (0, 1, 2) and headline["moss_tactile_torque"].seeds == (0, 1, 2)

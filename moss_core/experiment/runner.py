@@ -85,9 +85,8 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
                 keep_variants = list(value)
             elif key == "seeds":
                 quick_seeds = tuple(value)
-            elif "." in key:
-                section, name = key.split(".", 1)
-                cfg.setdefault(section, {})[name] = value
+            elif isinstance(value, dict):  # TOML reads `eval.episodes = 10` as {"eval": {"episodes": 10}}
+                cfg.setdefault(key, {}).update(value)
             else:
                 cfg[key] = value
     variants = []
