@@ -106,9 +106,9 @@ class PhysicalStream(nn.Module):
         past_tokens = self.encoder(past)  # [B, Tp, D]
         tokens = self.member.embed(ctx, noisy_future if self.future_prediction else None, tau, past=past_tokens)
         B, Tp = past_tokens.shape[:2]
-        valid = torch.ones(B, tokens.valid.shape[1], dtype=torch.bool, device=past.device)
-        if past_is_pad is not None and past_is_pad.shape[1] == Tp:
-            valid[:, :Tp] = ~past_is_pad.bool()
+        valid = token_validity(past, Tp, past_is_pad, None)
+        if tokens.valid.shape[1] > Tp:  # the future tokens exist whenever the sensor does
+            valid = torch.cat([valid, valid.new_ones(B, tokens.valid.shape[1] - Tp)], dim=1)
         if present is not None:
             valid &= present.bool()[:, None]
         tokens.valid = valid & tokens.valid
@@ -129,15 +129,30 @@ class SingleStreamTokens(nn.Module):
         self.encoders = nn.ModuleDict({m: specs[m].make_encoder(D, H, dims[m]) for m in specs})
         self.kind = nn.Parameter(torch.randn(len(specs), D) * 0.02)
 
-    def forward(self, pasts: dict[str, Tensor], present: dict[str, Tensor | None]) -> Tensor:
-        """pasts {m: [B, H, d]} -> extra tokens [B, sum_m T_m, D] (a dead sensor is zeroed)."""
-        out = []
+    def forward(self, inputs: dict[str, tuple[Tensor, Tensor | None, Tensor | None]]) -> tuple[Tensor, Tensor]:
+        """inputs {m: (past [B, H, d], past_is_pad [B, H] | None, present [B] | None)} ->
+        extra tokens [B, sum_m T_m, D] and their validity [B, sum_m T_m] (padded steps and
+        dead sensors are masked, as the decoupled streams mask them)."""
+        tokens, valid = [], []
         for i, (m, enc) in enumerate(self.encoders.items()):
-            x = pasts[m]
-            if present.get(m) is not None:
-                x = x * present[m].to(x.dtype)[:, None, None]
-            out.append(enc(x) + self.kind[i])
-        return torch.cat(out, dim=1)
+            past, pad, present = inputs[m]
+            t = enc(past) + self.kind[i]
+            v = token_validity(past, t.shape[1], pad, present)
+            tokens.append(t)
+            valid.append(v)
+        return torch.cat(tokens, dim=1), torch.cat(valid, dim=1)
+
+
+def token_validity(past: Tensor, n_tokens: int, past_is_pad: Tensor | None, present: Tensor | None) -> Tensor:
+    """[B, n_tokens] bool for an encoder's past tokens: a padded step masks its token when the
+    encoder keeps one token per step; a dead sensor (present False) masks them all."""
+    B = past.shape[0]
+    valid = torch.ones(B, n_tokens, dtype=torch.bool, device=past.device)
+    if past_is_pad is not None and past_is_pad.shape[1] == n_tokens:
+        valid &= ~past_is_pad.bool()
+    if present is not None:
+        valid &= present.bool()[:, None]
+    return valid
 
 
 @dataclass
@@ -222,14 +237,13 @@ class MossModel(nn.Module):
         (v_act [B, H, A_e], {m: v_phy [B, H, d]}, MixtureResult)."""
         members = self.expert.members()
         ai = self.expert.action_index
-        extra = None
+        extra = extra_valid = None
         if self.single is not None:
-            inputs = {m: self._physical_inputs(batch, m) for m in self.config.modalities}
-            extra = self.single({m: v[0] for m, v in inputs.items()}, {m: v[2] for m, v in inputs.items()})
+            extra, extra_valid = self.single({m: self._physical_inputs(batch, m) for m in self.config.modalities})
         tokens = []
         for i, mem in enumerate(members):
             if i == ai:
-                kw = {"extra": extra} if extra is not None else {}
+                kw = {"extra": extra, "extra_valid": extra_valid} if extra is not None else {}
                 tokens.append(mem.embed(ctx, noisy_actions, tau, **kw))
             else:
                 tokens.append(mem.embed(ctx, None, None))

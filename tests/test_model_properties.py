@@ -126,3 +126,35 @@ def test_sample_shapes_and_attention_capture(expert_name):
     mass = torch.stack(s.attention)  # [L, B, N, M, M]
     rows = [i for i, n in enumerate(s.members) if n != "vlm_prefix"]
     torch.testing.assert_close(mass[..., rows, :].sum(-1), torch.ones_like(mass[..., rows, 0]), atol=1e-4, rtol=0)
+
+
+def test_single_stream_dead_sensor_equals_its_absence(expert_name):
+    """The TA-VLA baseline masks a dead sensor's tokens inside the expert's sequence, so it
+    computes what the baseline built without that modality computes."""
+    both = build(expert_name, ("tactile", "torque"), variant="single_stream")
+    only = build(expert_name, ("tactile",), seed=1, variant="single_stream")
+    state = {k: v for k, v in both.state_dict().items() if not k.startswith("single.encoders.torque.")}
+    state["single.kind"] = state["single.kind"][:1]
+    only.load_state_dict(state, strict=True)
+    batch = example_batch(both, 3, generator=torch.Generator().manual_seed(0))
+    batch["observation.torque.present"] = torch.zeros(3, dtype=torch.bool)
+    batch["observation.tactile.past_is_pad"][:, :5] = True  # episode start: padded past steps
+    x, tau, _ = noisy_inputs(both, batch)
+    with torch.no_grad():
+        va, _, _ = both.velocity(batch, both.expert.observe(both.observation(batch)), x, tau, {}, {})
+        vb, _, _ = only.velocity(batch, only.expert.observe(only.observation(batch)), x, tau, {}, {})
+    torch.testing.assert_close(va, vb, atol=1e-5, rtol=1e-5)
+
+
+def test_independent_tau_draws_a_stream_time_apart_from_the_action_time(expert_name):
+    model = build(expert_name, shared_tau=False)
+    seen = {}
+
+    def spy(batch, ctx, noisy_a, tau, noisy_f, stream_tau, *a, **k):
+        seen["tau"], seen["stream"] = tau, stream_tau
+        return MossModel.velocity(model, batch, ctx, noisy_a, tau, noisy_f, stream_tau, *a, **k)
+
+    model.velocity = spy
+    model.compute_loss(example_batch(model, 4), generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(seen["stream"]["tactile"], seen["tau"])
+    assert not torch.equal(seen["stream"]["tactile"], seen["stream"]["torque"])

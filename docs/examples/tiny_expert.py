@@ -71,18 +71,23 @@ class TinyMember(PhysicalMember):
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width)
 
-    def embed(self, ctx, noisy, tau, past=None, extra=None):
+    def embed(self, ctx, noisy, tau, past=None, extra=None, extra_valid=None):
+        """past [B, Tp, D] (streams), extra [B, Te, D] + extra_valid [B, Te] (single-stream
+        baseline tokens), noisy [B, H, d] with tau [B] -> tokens."""
         h = ctx  # pooled h_t [B, Dh]
-        parts = []
+        parts, valid = [], []
+        B = h.shape[0]
         if past is not None:
             parts.append(past)
+            valid.append(torch.ones(B, past.shape[1], dtype=torch.bool))
         if extra is not None:
             parts.append(extra)
+            valid.append(extra_valid if extra_valid is not None else torch.ones(B, extra.shape[1], dtype=torch.bool))
         if noisy is not None:
             parts.append(self.inp(noisy) + self.time(time_features(tau, self.cfg.width))[:, None])
+            valid.append(torch.ones(B, noisy.shape[1], dtype=torch.bool))
         x = torch.cat(parts, dim=1) + self.cond(h)[:, None]
-        B, T = x.shape[:2]
-        return MemberTokens(x, torch.ones(B, T, dtype=torch.bool, device=x.device), torch.zeros(T, dtype=torch.long))
+        return MemberTokens(x, torch.cat(valid, dim=1).to(x.device), torch.zeros(x.shape[1], dtype=torch.long))
 
     def readout(self, x, tokens):
         return self.norm(x[:, -self.cfg.horizon:])

@@ -199,12 +199,14 @@ class GR00TActionMember(Member):
         return self.dit.transformer_blocks
 
     def embed(
-        self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None, **_: Any
+        self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None,
+        extra_valid: Tensor | None = None, **_: Any
     ) -> MemberTokens:
         """noisy actions A^tau [B, H, A], tau [B] -> sa_embs [B, 1 + F (+ Te) + H, D].
 
         extra [B, Te, D]: tokens inserted between the future tokens and the action tokens
-        (single-stream TA-VLA baseline: physical tokens inside the expert)."""
+        (single-stream TA-VLA baseline: physical tokens inside the expert); extra_valid [B, Te]
+        masks padded / dead-sensor ones out of the self-attention."""
         cfg = self.config
         if noisy is None or tau is None:
             raise ValueError("gr00t_n15 action member needs noisy actions [B, H, A] and tau [B]")
@@ -220,8 +222,11 @@ class GR00TActionMember(Member):
         x = torch.cat(parts, dim=1)
         cond = DiTCond(self.dit.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
         T = x.shape[1]
-        return MemberTokens(x=x, valid=torch.ones(B, T, dtype=torch.bool, device=x.device),
-                            ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
+        valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
+        if extra is not None and extra_valid is not None:
+            k = 1 + future.shape[1]
+            valid[:, k:k + extra.shape[1]] = extra_valid.bool()
+        return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
         """Final hidden [B, T, D] -> velocity v_psi [B, H, A] of the last H tokens."""

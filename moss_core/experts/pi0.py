@@ -156,11 +156,13 @@ class PI0Action(Member):
         self.action_time_mlp_out = nn.Linear(D, D)
         self.action_out_proj = nn.Linear(D, cfg.action_dim)
 
-    def embed(self, ctx: PI0Context, noisy: Tensor, tau: Tensor, extra: Tensor | None = None, **_: Tensor) -> MemberTokens:
+    def embed(self, ctx: PI0Context, noisy: Tensor, tau: Tensor, extra: Tensor | None = None,
+              extra_valid: Tensor | None = None, **_: Tensor) -> MemberTokens:
         """noisy x_t [B, H, A], tau t [B], extra [B, Te, D] or None -> suffix tokens.
 
         ar flags: state [1], extra [0]*Te (they join the state's block: the single-stream
-        TA-VLA baseline), actions [1, 0, ..., 0].
+        TA-VLA baseline), actions [1, 0, ..., 0].  extra_valid [B, Te] masks padded or
+        dead-sensor extra tokens.
         """
         cfg = self.cfg
         B = ctx.state.shape[0]
@@ -183,6 +185,8 @@ class PI0Action(Member):
         ar += [1] + [0] * (cfg.horizon - 1)
         x = torch.cat(parts, dim=1)
         valid = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+        if extra is not None and extra_valid is not None:
+            valid[:, 1:1 + extra.shape[1]] = extra_valid.bool()
         return MemberTokens(x=x, valid=valid, ar=torch.tensor(ar, dtype=torch.int64, device=x.device))
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
