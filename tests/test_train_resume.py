@@ -43,6 +43,21 @@ def test_resume_is_bit_identical(data, reference, tmp_path, stops):
     assert strip(run) == strip(reference)
 
 
+def test_a_finished_run_extended_by_resume_moves_its_final(data, tmp_path):
+    """Resuming a finished run with more steps (stopped once in between) trains on from the
+    step checkpoints and replaces final/; it never reloads the stale final/."""
+    run = tmp_path / "run"
+    train("sim_pi0_small", data, run, OV)
+    short = load_file(str(run / "final" / "model.safetensors"))
+    train(None, None, run, ["stage2.steps=8"], resume=True, max_steps=11)  # interrupted extension
+    train(None, None, run, ["stage2.steps=8"], resume=True)
+    final = load_file(str(run / "final" / "model.safetensors"))
+    last = sorted((run / "checkpoints").glob("step-*"))[-1]
+    assert last.name == "step-000012"
+    assert all(torch.equal(final[k], v) for k, v in load_file(str(last / "model.safetensors")).items())
+    assert any(not torch.equal(final[k], short[k]) for k in short)
+
+
 def test_resume_needs_a_run(tmp_path):
     with pytest.raises(RecipeError, match="holds no run"):
         train(None, None, tmp_path, resume=True)

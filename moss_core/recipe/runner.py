@@ -252,8 +252,8 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
         raise RecipeError(f"batch_size {rec.batch_size} is not divisible by the {ctx.world} processes")
     model = prep.model
     step = 0
-    if state is not None:
-        sd, _, _ = ckpt.read_checkpoint(out)
+    if state is not None:  # the step checkpoint the state came from (never a stale final/)
+        sd, _, _ = ckpt.read_checkpoint(ckpt.latest_checkpoint(out))
         model.load_state_dict(sd, strict=True)
         step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
@@ -324,7 +324,9 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
             if step >= stop:
                 break
         if step >= total and ctx.is_main:
-            sd, cfg, _ = ckpt.read_checkpoint(out)  # the last step checkpoint, without optimiser state
+            # the last step checkpoint, without optimiser state (a resumed, extended run
+            # replaces the final/ of its shorter self)
+            sd, cfg, _ = ckpt.read_checkpoint(ckpt.latest_checkpoint(out))
             ckpt.write_checkpoint(out, "final", sd, cfg, None)
         dist_.barrier(ctx)
         if on_end is not None:
