@@ -62,3 +62,17 @@ def flow_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> Tenso
         mask = mask[..., None].expand_as(err)
     mask = mask.to(err.dtype)
     return (err * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def sample_beta(a: float, b: float, n: int, generator: torch.Generator | None = None, device=None) -> Tensor:
+    """n draws of Beta(a, b) [n] float32, reproducible from ``generator``.
+
+    Beta(a, 1), the case both reference experts use (a = 1.5), is the exact inverse CDF
+    s = U^(1/a).  Other shapes draw through numpy, seeded from the generator."""
+    if b == 1.0:
+        return torch.rand(n, generator=generator, device=device, dtype=torch.float32).pow(1.0 / a)
+    import numpy as np
+
+    seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator).item()) if generator is not None else None
+    draws = np.random.default_rng(seed).beta(a, b, size=n).astype(np.float32)
+    return torch.from_numpy(draws).to(device)

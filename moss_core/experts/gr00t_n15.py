@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, Observation, PhysicalMember
 from moss_core.experts.dit import DiT, DiTCond, SelfAttentionTransformer, TimestepEncoder
-from moss_core.flow import CLEAN_AT_ONE, flow_loss
+from moss_core.flow import CLEAN_AT_ONE, flow_loss, sample_beta
 
 
 @dataclass(frozen=True)
@@ -387,16 +387,9 @@ class GR00T_N15(ActionExpert):
         return GR00TPhysicalMember(self.config, dim)
 
     def sample_time(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> Tensor:
-        """tau = (s_noise - s) / s_noise with s ~ Beta(alpha, beta) (1.5, 1): [B], clean at 1.
-
-        For beta = 1 the Beta draw is exact inverse-CDF sampling s = u^(1/alpha), which
-        honours ``generator``; other betas use torch.distributions.Beta (global RNG)."""
+        """tau = (s_noise - s) / s_noise with s ~ Beta(alpha, beta) (1.5, 1): [B], clean at 1."""
         c = self.config
-        if c.noise_beta_beta == 1.0:
-            u = torch.rand(batch_size, generator=generator, device=device)
-            s = u.pow(1.0 / c.noise_beta_alpha)
-        else:
-            s = torch.distributions.Beta(c.noise_beta_alpha, c.noise_beta_beta).sample((batch_size,)).to(device)
+        s = sample_beta(c.noise_beta_alpha, c.noise_beta_beta, batch_size, generator, device)
         return (c.noise_s - s) / c.noise_s
 
     # -- bare-expert conveniences -----------------------------------------------------------

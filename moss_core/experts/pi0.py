@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, Observation, PhysicalMember
 from moss_core.experts.gemma import GEMMA_2B, GEMMA_300M, GemmaConfig, RMSNorm, gemma_blocks
-from moss_core.flow import NOISE_AT_ONE
+from moss_core.flow import NOISE_AT_ONE, sample_beta
 
 
 def posemb_sincos(t: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
@@ -304,17 +304,9 @@ class PI0(ActionExpert):
         )
 
     def sample_time(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> Tensor:
-        """t ~ Beta(a, b) * 0.999 + 0.001, [B] float32.  For b = 1 (pi0's Beta(1.5, 1)) the
-        draw is the exact inverse CDF t = U^(1/a), so a torch.Generator can seed it."""
+        """t ~ Beta(a, b) * 0.999 + 0.001, [B] float32 (pi0: Beta(1.5, 1))."""
         a, b = self.config.time_beta
-        if b == 1.0:
-            u = torch.rand(batch_size, generator=generator, device=device, dtype=torch.float32)
-            raw = u.pow(1.0 / a)
-        else:
-            if generator is not None:
-                raise ValueError(f"a generator is only supported for Beta(a, 1) time sampling, config has Beta({a}, {b})")
-            raw = torch.distributions.Beta(torch.tensor(a), torch.tensor(b)).sample((batch_size,)).to(device)
-        return raw * self.config.time_scale + self.config.time_offset
+        return sample_beta(a, b, batch_size, generator, device) * self.config.time_scale + self.config.time_offset
 
     @torch.no_grad()
     def sample_actions(self, obs: Observation, noise: Tensor | None = None, num_steps: int | None = None,
