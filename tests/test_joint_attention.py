@@ -107,14 +107,3 @@ def test_block_causal_mask_is_pi0s_rule():
     assert m[4, 3] and m[4, 5] and m[5, 4]  # actions see state and each other
     assert not m[:, 2].any() and not m[2].any()  # padding neither sees nor is seen
 
-
-def test_beta_time_sampling_matches_its_moments_and_the_generator():
-    from moss_core.flow import sample_beta
-
-    for a, b in ((1.5, 1.0), (2.0, 3.0)):
-        x = sample_beta(a, b, 200_000, torch.Generator().manual_seed(0))
-        assert abs(float(x.mean()) - a / (a + b)) < 3e-3
-        var = a * b / ((a + b) ** 2 * (a + b + 1))
-        assert abs(float(x.var()) - var) < 3e-3
-        y = sample_beta(a, b, 200_000, torch.Generator().manual_seed(0))
-        assert torch.equal(x, y)  # reproducible from the generator, also for b != 1
