@@ -50,7 +50,6 @@ def test_windows_stay_inside_episode_and_mark_pads(ds):
                                     (fut, b["observation.torque.future_is_pad"], f + 1 + k)):
                 assert bool(pad[row, k]) == (frame < 0 or frame >= n)
                 assert got[row, k].item() == 100 * e + min(max(frame, 0), n - 1)
-    assert b["observation.torque.past"][:, -1].equal(b["observation.torque.past"][:, -1])
     np.testing.assert_array_equal(b["observation.torque.past"][:, -1, 0].numpy(), ds.arrays["observation.torque"][:, 0])
     assert b["task"][6] == "e1"
 

@@ -38,7 +38,8 @@ def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path,
     assert expert and streams
     assert all(torch.equal(s1[k], init[k]) for k in expert)  # bit-identical after stage 1
     assert all(torch.equal(s1[k], init[k]) for k in init if k.startswith("backbone."))  # freeze_backbone
-    assert sum(not torch.equal(s1[k], init[k]) for k in streams) > len(streams) // 2
+    unchanged = [k for k in streams if torch.equal(s1[k], init[k])]
+    assert not unchanged, f"stream tensors that stage 1 did not train: {unchanged}"
     assert any(not torch.equal(s2[k], s1[k]) for k in expert)  # stage 2 fine-tunes the expert
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["stage"] for m in lines] == ["stage1"] * 3 + ["stage2"] * 2
