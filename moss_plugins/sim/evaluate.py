@@ -20,25 +20,15 @@ to have each worker load its own copy.
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 from collections import Counter
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from moss_core.experiment.stats import wilson_interval
+
 EVAL_SEED = 1000
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a binomial proportion (well-behaved at 0 and n)."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[str] = (),

@@ -207,7 +207,7 @@ def main(argv=None) -> None:
     """python -m moss_plugins.sim.experts --episodes 50: expert and blind success per task."""
     import argparse
 
-    from moss_plugins.sim.evaluate import wilson_interval
+    from moss_core.experiment.stats import wilson_interval
     from moss_plugins.sim.tasks import TASKS
 
     p = argparse.ArgumentParser(description=main.__doc__)
