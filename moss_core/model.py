@@ -278,6 +278,9 @@ class MossModel(nn.Module):
         for m in self.streams:
             taus[m] = tau if self.config.shared_tau else self.expert.sample_time(B, generator=generator, device=dev)
             if self.config.future_prediction:
+                if f"observation.{m}.future" not in batch:
+                    raise KeyError(f"batch has no 'observation.{m}.future' (the future window L_phy needs for "
+                                   f"modality '{m}'); batch keys: {', '.join(sorted(batch))}")
                 fut = batch[f"observation.{m}.future"]  # m_{t+1:t+H}
                 eps_m = torch.randn(fut.shape, generator=generator, device=dev, dtype=fut.dtype)
                 noisy_f[m] = self.flow.interpolate(fut, eps_m, taus[m])

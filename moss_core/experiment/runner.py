@@ -154,15 +154,24 @@ def collect_job(tasks: list[str], episodes: int, seed: int, out: str) -> dict[st
 
 
 def train_job(recipe: str, data: str, out: str, overrides: dict[str, Any]) -> str:
-    """One training run; resumes a run directory that holds checkpoints but no final/."""
-    from moss_core.recipe import train
+    """One training run; resumes a run directory that holds checkpoints but no final/.  A run
+    directory trained with other settings than the config asks for now is an error (never
+    silently reused)."""
+    from moss_core.recipe import load_recipe, train
 
     out_p = Path(out)
+    args = [f"{k}={json.dumps(v)}" for k, v in overrides.items()]
+    if (out_p / "run.json").exists():
+        saved = json.loads((out_p / "run.json").read_text())["recipe"]
+        wanted = load_recipe(recipe, args).to_dict()
+        differ = sorted(k for k in wanted if k != "name" and saved.get(k) != wanted[k])
+        if differ:
+            raise ExperimentError(f"{out} was trained with other settings ({', '.join(differ)}); "
+                                  "delete it or use another --out")
     if (out_p / "final").exists():
         return out
     resume = out_p.exists() and any(out_p.iterdir())
-    train(recipe if not resume else None, data if not resume else None, out,
-          [f"{k}={json.dumps(v)}" for k, v in overrides.items()] if not resume else None, resume=resume)
+    train(recipe if not resume else None, data if not resume else None, out, None if resume else args, resume=resume)
     return out
 
 
