@@ -42,6 +42,9 @@ def test_every_phase_writes_its_files(run):
     assert "| base (ref) |" in md and "dead:torque" in md and "Wall time per phase" in md
     for png in out.glob("tables/*/success.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    figures = sorted(out.glob("figures/*.png"))  # one insight figure per recording
+    assert [f.stem for f in figures] == ["moss_tt__BoardWipe", "moss_tt__SortByWeight"]
+    assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in figures) and "figures/" in md
     timings = json.loads((out / "timings.json").read_text())
     assert set(timings) == {"collect", "pretrain", "finetune", "evaluate", "report"}
 

@@ -328,8 +328,41 @@ def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
         paths = write_table(subset, folder, table.get("reference"), table["title"])
         body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
         parts.append(body)
+    figures = [recording_figure(rrd, exp.out / "figures") for rrd in sorted((exp.out / "recordings").glob("*.rrd"))]
+    if figures:
+        parts.append("## Inside one episode (rerun recordings)\n\nMeasured signal against each re-plan's predicted "
+                     "future window, and the action tokens' attention mass on each stream (z-scored over the "
+                     "episode).\n\n" + "".join(f"![{f.stem}]({f.relative_to(exp.out)})\n" for f in figures))
     parts.append("## Wall time per phase\n\n| phase | minutes |\n|---|---|\n"
                  + "".join(f"| {k} | {v / 60:.1f} |\n" for k, v in timings.items()))
     report = exp.out / "results.md"
     report.write_text("\n".join(parts))
     return report
+
+
+def recording_figure(rrd: Path, out_dir: Path) -> Path:
+    """The paper's two insight panels for one recorded episode: joint-2 torque (or the first
+    channel of the first stream) measured vs predicted per re-plan, and attention z-scores."""
+    from moss_core.experiment.report import plot_traces
+    from moss_core.viz.rerun_recording import entities, read_series
+
+    names = entities(rrd)
+    streams = sorted({n.split("/")[2] for n in names if n.startswith("/attention_z/")})
+    m = "torque" if "torque" in streams else streams[0]
+    channel = "joint_2" if m == "torque" else None
+    from moss_core.registry import REGISTRY
+
+    spec = REGISTRY.get("modalities", m)
+    channels = list(spec.channel_names or [str(i) for i in range(spec.dim)])
+    column = channels.index(channel) if channel in channels else 0  # predictions hold channels in spec order
+    pick = f"physical/{m}/measured/{channels[column]}"
+    steps, values = read_series(rrd, pick)
+    predictions = []
+    for plan in sorted(n for n in names if n.startswith(f"/physical/{m}/predicted/plan_")):
+        ps, pv = read_series(rrd, plan)
+        predictions.append((ps, pv[:, column]))
+    attention = {s_: read_series(rrd, f"attention_z/{s_}/mean") for s_ in streams}
+    attention = {k: (v[0], v[1][:, 0]) for k, v in attention.items()}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return plot_traces(out_dir / f"{rrd.stem}.png", (steps, values[:, 0]), predictions, attention,
+                       label=f"{m} {pick.rsplit('/', 1)[-1]}", title=rrd.stem.replace("__", " on "))
