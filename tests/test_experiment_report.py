@@ -208,3 +208,13 @@ def test_bad_results_name_the_problem(tmp_path):
     bad.write_text(json.dumps({"format": "csv", "rows": []}))
     with pytest.raises(ValueError, match="expected 'moss.results/1'"):
         load_results(bad)
+
+
+def test_bars_at_zero_and_full_success_plot(tmp_path):
+    """k = 0 and k = n: the Wilson bound equals the rate up to rounding; the plot must not fail."""
+    from moss_core.experiment.report import EvalResult, write_report
+
+    rows = [EvalResult("base", "gr00t_n15", t, 0, k, 50) for t, k in (("A", 0), ("B", 50), ("C", 3))]
+    rows += [EvalResult("moss", "gr00t_n15", t, s, k, 50) for t, k in (("A", 0), ("B", 50), ("C", 49)) for s in (0, 1)]
+    paths = write_report(rows, tmp_path, reference="base")
+    assert paths["plot"].read_bytes()[:4] == b"\x89PNG"

@@ -340,7 +340,8 @@ def plot_success_bars(summary: Summary, path: str | Path, title: str = "") -> Pa
         label = row_label(key) + (f" / {key[1]}" if len({k[1] for k in summary.rows}) > 1 else "")
         pos = x - 0.4 + width * (i + 0.5)
         ax.bar(pos, 100 * rate, width, label=label,
-               yerr=100 * np.nan_to_num(np.stack([rate - lo, hi - rate])), capsize=2)
+               # clipped: at k = 0 (or n) the Wilson bound and the rate differ by float rounding
+               yerr=100 * np.clip(np.nan_to_num(np.stack([rate - lo, hi - rate])), 0.0, None), capsize=2)
         for p, c in zip(pos, cols):
             cell = summary.cells[key].get(c)
             if cell is not None and cell.significant:
