@@ -28,7 +28,7 @@ from rich.console import Console
 console = Console()
 
 KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "pretrain", "finetune", "eval", "experts",
-             "variants", "tables", "quick"}
+             "variants", "tables", "quick", "decisions"}
 VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions", "one_stage", "future_prediction",
                 "modality_dropout", "shared_tau", "lambda_phy"}
 
@@ -328,6 +328,8 @@ def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
         paths = write_table(subset, folder, table.get("reference"), table["title"])
         body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
         parts.append(body)
+    for decision in exp.config.get("decisions", []):
+        parts.append(decision_table(rows, decision))
     figures = [recording_figure(rrd, exp.out / "figures") for rrd in sorted((exp.out / "recordings").glob("*.rrd"))]
     if figures:
         parts.append("## Inside one episode (rerun recordings)\n\nMeasured signal against each re-plan's predicted "
@@ -366,3 +368,49 @@ def recording_figure(rrd: Path, out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     return plot_traces(out_dir / f"{rrd.stem}.png", (steps, values[:, 0]), predictions, attention,
                        label=f"{m} {pick.rsplit('/', 1)[-1]}", title=rrd.stem.replace("__", " on "))
+
+
+def decision_table(rows, decision: dict[str, Any]) -> str:
+    """The decision the hidden variable governs, isolated from execution failures: among the
+    episodes that reached the decision (success or the named wrong-decision failure), the
+    share decided right, with Wilson 95 % intervals and a Fisher test against a reference row
+    (Holm-corrected over the rows)."""
+    from moss_core.experiment.stats import fisher_exact, holm, wilson_interval
+
+    task, wrong = decision["task"], decision["wrong"]
+    references = decision.get("reference", ["base"])
+    references = [references] if isinstance(references, str) else list(references)
+    counts: dict[tuple[str, str], list[int]] = {}
+    expert_of: dict[str, str] = {}
+    for r in rows:
+        if r.task != task:
+            continue
+        expert_of[r.variant] = r.expert
+        c = counts.setdefault((r.variant, r.condition), [0, 0])
+        c[0] += r.successes
+        c[1] += int(r.failures.get(wrong, 0))
+    ref_of = {expert_of[v]: v for v in references if v in expert_of}  # one reference row per expert
+    keys = list(counts)
+    tests = []
+    for k in keys:
+        ref = ref_of.get(expert_of[k[0]])
+        if ref is None or k == (ref, "") or not sum(counts[k]):
+            continue
+        right, n = counts[k][0], sum(counts[k])
+        tests.append((k, fisher_exact(right, n, counts[(ref, "")][0], sum(counts[(ref, "")]))))
+    adjusted = dict(zip([k for k, _ in tests], holm([p for _, p in tests])[0])) if tests else {}
+    ref = " / ".join(f"`{v}`" for v in ref_of.values())
+    lines = [f"## Decision accuracy on {task} (the hidden variable's decision)\n",
+             f"Among episodes that reached the decision (success or `{wrong}`): the share decided right. "
+             f"Chance is 50 %. p: Fisher exact vs the reference row of the same expert ({ref}), "
+             f"Holm-corrected over {len(tests)} rows; * p < 0.05.\n",
+             "| Variant | Condition | right / decided | % [95 % CI] | p (Holm) |", "| --- | --- | ---: | ---: | ---: |"]
+    for k in keys:
+        right, wrong_n = counts[k]
+        n = right + wrong_n
+        lo, hi = wilson_interval(right, n) if n else (0.0, 1.0)
+        p = adjusted.get(k)
+        mark = "" if p is None else f"{p:.3g}" + (" *" if p < 0.05 else "")
+        lines.append(f"| {k[0]} | {k[1] or '—'} | {right} / {n} | {100 * right / max(n, 1):.1f} "
+                     f"[{100 * lo:.1f}, {100 * hi:.1f}] | {mark} |")
+    return "\n".join(lines) + "\n"
