@@ -105,12 +105,10 @@ class PhysicalStream(nn.Module):
         """past [B, H, d] (m_{t-H+1:t}), noisy_future [B, H, d] or None, tau [B] -> tokens."""
         past_tokens = self.encoder(past)  # [B, Tp, D]
         tokens = self.member.embed(ctx, noisy_future if self.future_prediction else None, tau, past=past_tokens)
-        B, Tp = past_tokens.shape[:2]
-        valid = token_validity(past, Tp, past_is_pad, None)
-        if tokens.valid.shape[1] > Tp:  # the future tokens exist whenever the sensor does
-            valid = torch.cat([valid, valid.new_ones(B, tokens.valid.shape[1] - Tp)], dim=1)
-        if present is not None:
-            valid &= present.bool()[:, None]
+        Tp, Tf = past_tokens.shape[1], tokens.valid.shape[1] - past_tokens.shape[1]
+        valid = token_validity(past, Tp, past_is_pad, present)
+        if Tf:  # the future tokens exist whenever the sensor does
+            valid = torch.cat([valid, token_validity(past, Tf, None, present)], dim=1)
         tokens.valid = valid & tokens.valid
         return tokens
 

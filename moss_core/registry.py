@@ -18,6 +18,7 @@ both packages.
 from __future__ import annotations
 
 import difflib
+import importlib
 import importlib.metadata as md
 from dataclasses import dataclass, field
 from typing import Any
@@ -115,7 +116,7 @@ class Registry:
             package, target = claims[0]
             try:
                 module, _, attr = target.partition(":")
-                obj = importlib_import(module)
+                obj = importlib.import_module(module)
                 for part in attr.split(".") if attr else []:
                     obj = getattr(obj, part)
             except Exception as exc:  # a broken plugin must not break the others
@@ -166,12 +167,6 @@ class Registry:
 
     def unregister(self, group: str, name: str) -> None:
         self._runtime[group].pop(name, None)
-
-
-def importlib_import(module: str):
-    import importlib
-
-    return importlib.import_module(module)
 
 
 REGISTRY = Registry()

@@ -232,11 +232,11 @@ def run_experiment(exp: Experiment) -> Path:
     data = out / "data"
     c = cfg["collect"]
     console.rule("collect")
-    phase("collect", lambda: _run_parallel(
-        [] if (data / "meta" / "info.json").exists() and Path(str(data) + ".tasks.json").exists()
-        and set(json.loads(Path(str(data) + ".tasks.json").read_text())) >= set(exp.tasks)
-        else [("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))],
-        1, "collect"))
+    collected = Path(str(data) + ".tasks.json")  # written by collect_job after each task
+    done = set(json.loads(collected.read_text())) if collected.exists() else set()
+    jobs = [] if done >= set(exp.tasks) else [
+        ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))]
+    phase("collect", lambda: _run_parallel(jobs, 1, "collect"))
 
     experts = sorted({v.expert for v in exp.variants})
     pre = cfg["pretrain"]

@@ -32,8 +32,11 @@ EVAL_SEED = 1000
 
 
 def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[str] = (),
-                zero: Sequence[str] = ()) -> dict[str, Any]:
-    """One closed-loop episode -> {"seed", "success", "failure", "hidden", "steps"}."""
+                zero: Sequence[str] = (), on_step: Callable[[int, dict, Any], None] | None = None) -> dict[str, Any]:
+    """One closed-loop episode -> {"seed", "success", "failure", "hidden", "steps"}.
+
+    on_step(step, obs, prediction) sees every frame as the env returned it (before any sensor
+    is silenced); ``prediction`` is the policy's output at re-planning steps, else None."""
     blank = {f"observation.{m}" for m in (*dead, *zero)}
     for key in blank:
         if key not in env.observation_space.spaces:
@@ -51,13 +54,18 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
     policy.reset()
     steps, done = 0, False
     while not done:
-        chunk = np.asarray(policy.predict_action(frame_of(obs), dead=tuple(dead)).actions)
+        out = policy.predict_action(frame_of(obs), dead=tuple(dead))
+        if on_step is not None:
+            on_step(steps, obs, out)
+        chunk = np.asarray(out.actions)
         n = min(max(1, n_action_steps), len(chunk))
         for j, action in enumerate(chunk[:n]):
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
-            if terminated or truncated:
-                done = True
+            done = terminated or truncated
+            if (done or j < n - 1) and on_step is not None:
+                on_step(steps, obs, None)
+            if done:
                 break
             if j < n - 1 and observe is not None:
                 observe(frame_of(obs), dead=tuple(dead))
