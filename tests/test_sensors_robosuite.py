@@ -9,7 +9,7 @@ from moss_core.registry import REGISTRY
 from moss_core.specs import ModalitySpec
 from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.experts import make_expert
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 
 class ProximitySensor(SensorAdapter):

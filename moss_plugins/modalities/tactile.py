@@ -47,6 +47,6 @@ tactile = ModalitySpec(
     channel_names=tuple(
         f"pad{p}_unit{u}_{a}" for p in range(PADS) for u in range(UNITS_PER_PAD) for a in "xyz"
     ),
-    sensors={"robosuite": "moss_plugins.sensors.robosuite_tactile:TactileSensor"},
+    sensors={"robosuite": "moss_plugins.sim.sensors.tactile:TactileSensor"},
     description="AnySkin-like: 2 pads x 5 units x 3-axis force",
 )

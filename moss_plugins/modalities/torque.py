@@ -7,6 +7,6 @@ torque = ModalitySpec(
     dim=7,
     units="N m",
     channel_names=tuple(f"joint_{i}" for i in range(1, 8)),
-    sensors={"robosuite": "moss_plugins.sensors.robosuite_torque:TorqueSensor"},
+    sensors={"robosuite": "moss_plugins.sim.sensors.torque:TorqueSensor"},
     description="7 arm joint torques",
 )

@@ -7,6 +7,6 @@ wrench = ModalitySpec(
     dim=6,
     units="N | N m",
     channel_names=("fx", "fy", "fz", "tx", "ty", "tz"),
-    sensors={"robosuite": "moss_plugins.sensors.robosuite_wrench:WrenchSensor"},
+    sensors={"robosuite": "moss_plugins.sim.sensors.wrench:WrenchSensor"},
     description="6-d end-effector force/torque",
 )

@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 
 from moss_plugins.sim.scene import MossTableEnv
-from moss_plugins.sim.sensing import check_reading
+from moss_plugins.sim.sensors.adapter import check_reading
 from moss_plugins.sim.tasks import ENV_STATE_DIM, TASKS, Task
 
 STATE_DIM = 9

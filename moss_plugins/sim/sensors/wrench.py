@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 FORCE, TORQUE = "gripper0_right_force_ee", "gripper0_right_torque_ee"
 

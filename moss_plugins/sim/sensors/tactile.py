@@ -17,7 +17,7 @@ import numpy as np
 
 from moss_plugins.modalities.tactile import AXES, PADS, UNITS_PER_PAD
 from moss_plugins.sim.meshes import taxel_layout
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 PAD_GEOMS = ("gripper0_right_finger1_pad_collision", "gripper0_right_finger2_pad_collision")
 SIGMA = 0.004
