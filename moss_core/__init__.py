@@ -1,9 +1,9 @@
 """moss: modular sensory streams for pretrained VLA action experts (MoSS, CoRL 2026)."""
 
 from moss_core.registry import REGISTRY
-from moss_core.specs import EmbodimentSpec, ModalitySpec, SpecError
+from moss_core.specs import EmbodimentSpec, ModalitySpec, SensorRange, SpecError
 
-__all__ = ["REGISTRY", "ModalitySpec", "EmbodimentSpec", "SpecError", "build_policy"]
+__all__ = ["REGISTRY", "ModalitySpec", "EmbodimentSpec", "SpecError", "SensorRange", "build_policy"]
 
 
 def __getattr__(name: str):

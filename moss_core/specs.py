@@ -29,6 +29,35 @@ class SpecError(ValueError):
 
 
 @dataclass(frozen=True)
+class SensorRange:
+    """What a physical sensor can report: each channel saturates at +-saturation.
+
+    saturation: one bound for every channel, or one per channel (len == the modality's dim),
+                in ``units``; a real device clips there (an AnySkin unit, a joint torque sensor).
+    units:      the unit of the bound ("N", "N m"); equal to the modality's ``units`` when both are set.
+
+    Readings are clipped to [-saturation, +saturation] where a simulator produces them
+    (``moss_plugins.sim.sensors.adapter.saturate``), so training data looks like the device.
+    """
+
+    saturation: float | tuple[float, ...]
+    units: str = ""
+
+    def __post_init__(self) -> None:
+        values = self.saturation if isinstance(self.saturation, tuple) else (self.saturation,)
+        if not values or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 for v in values):
+            raise SpecError(f"SensorRange saturation must be a positive number or a tuple of them, got {self.saturation!r}")
+
+    def bounds(self, dim: int) -> tuple[float, ...]:
+        """Per-channel saturation, ``[dim]``."""
+        if isinstance(self.saturation, tuple):
+            if len(self.saturation) != dim:
+                raise SpecError(f"SensorRange has {len(self.saturation)} saturation values for dim {dim}")
+            return tuple(float(v) for v in self.saturation)
+        return (float(self.saturation),) * dim
+
+
+@dataclass(frozen=True)
 class ModalitySpec:
     """One physical sensing modality.
 
@@ -42,6 +71,8 @@ class ModalitySpec:
                 processor, never inside the model.
     sensors:    embodiment-family -> "module:attr" of a sensor adapter factory, imported
                 only when a simulator or robot asks for it (e.g. {"robosuite": "..."}).
+    range:      optional :class:`SensorRange`, the device's saturation (and its units); None
+                when the signal has no physical bound worth modelling.
     """
 
     name: str
@@ -53,6 +84,7 @@ class ModalitySpec:
     normalization: str = "mean_std"
     sensors: Mapping[str, str] = field(default_factory=dict)
     description: str = ""
+    range: SensorRange | None = None
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
@@ -67,6 +99,15 @@ class ModalitySpec:
             raise SpecError(
                 f"modality '{self.name}': normalization '{self.normalization}' not in mean_std, min_max, identity"
             )
+        if self.range is not None:
+            if not isinstance(self.range, SensorRange):
+                raise SpecError(f"modality '{self.name}': range must be a SensorRange, got {type(self.range).__name__}")
+            try:
+                self.range.bounds(self.dim)
+            except SpecError as exc:
+                raise SpecError(f"modality '{self.name}': {exc}") from None
+            if self.range.units and self.units and self.range.units != self.units:
+                raise SpecError(f"modality '{self.name}': range units '{self.range.units}' differ from units '{self.units}'")
 
     @property
     def key(self) -> str:

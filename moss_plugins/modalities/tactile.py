@@ -11,9 +11,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from moss_core.specs import ModalitySpec
+from moss_core.specs import ModalitySpec, SensorRange
 
 PADS, UNITS_PER_PAD, AXES = 2, 5, 3
+# An AnySkin-like unit saturates: each axis reads at most +-SATURATION_N.  Above what one unit sees
+# in a firm Panda grasp (the 20 N finger force spreads over the pad's 5 units: <= 4.7 N per unit in
+# expert episodes, docs/simulation.md), so a normal grasp never clips; a hard point impact does.
+SATURATION_N = 10.0
 
 
 class TaxelSetEncoder(nn.Module):
@@ -48,5 +52,6 @@ tactile = ModalitySpec(
         f"pad{p}_unit{u}_{a}" for p in range(PADS) for u in range(UNITS_PER_PAD) for a in "xyz"
     ),
     sensors={"robosuite": "moss_plugins.sim.sensors.tactile:TactileSensor"},
+    range=SensorRange(SATURATION_N, "N"),
     description="AnySkin-like: 2 pads x 5 units x 3-axis force",
 )

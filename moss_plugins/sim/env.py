@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 
 from moss_plugins.sim.scene import MossTableEnv
-from moss_plugins.sim.sensors.adapter import check_reading
+from moss_plugins.sim.sensors.adapter import SensorAdapterError, build_adapter, call_adapter, check_reading, saturate
 from moss_plugins.sim.tasks import ENV_STATE_DIM, TASKS, Task
 
 STATE_DIM = 9
@@ -47,11 +47,27 @@ def make_task(name: str) -> Task:
     return TASKS[name]()
 
 
-def resolve_modalities(extra: Sequence[str] = ()) -> dict:
-    """The embodiment's modalities plus ``extra`` ones, name -> ModalitySpec (registry order)."""
+def resolve_embodiment(embodiment=EMBODIMENT):
+    """An EmbodimentSpec (name, TOML path or spec) that this env can simulate.
+
+    It must be of family "robosuite" with the Panda's action [7] and state [9]; its sensors may
+    differ from ``robosuite_panda`` (a third-party modality with a robosuite adapter)."""
+    from moss_core.builder import resolve_embodiment as resolve
+
+    emb = resolve(embodiment)
+    if emb.family != "robosuite":
+        raise SensorAdapterError(f"embodiment '{emb.name}' has family '{emb.family}'; the sim needs family 'robosuite'")
+    if (emb.action.dim, emb.state.dim) != (ACTION_DIM, STATE_DIM):
+        raise SensorAdapterError(f"embodiment '{emb.name}' has action/state dims ({emb.action.dim}, {emb.state.dim}); "
+                                 f"the sim's Panda has ({ACTION_DIM}, {STATE_DIM})")
+    return emb
+
+
+def resolve_modalities(extra: Sequence[str] = (), embodiment=EMBODIMENT) -> dict:
+    """The embodiment's modalities plus ``extra`` ones, name -> ModalitySpec (embodiment order first)."""
     from moss_core.registry import REGISTRY
 
-    emb = REGISTRY.get("embodiments", EMBODIMENT)
+    emb = resolve_embodiment(embodiment)
     names = list(emb.sensors) + [m for m in extra if m not in emb.sensors]
     return {n: REGISTRY.get("modalities", n) for n in names}
 
@@ -60,7 +76,7 @@ class MossSimEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task: str = "SortByWeight", modalities: Sequence[str] = (), render: bool = False,
-                 camera_size: int = 84, render_mode: str | None = None):
+                 camera_size: int = 84, render_mode: str | None = None, embodiment=EMBODIMENT):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode '{render_mode}' not in {self.metadata['render_modes']}")
         self.render_mode = render_mode
@@ -68,16 +84,20 @@ class MossSimEnv(gym.Env):
         self.task = make_task(task)
         self.task_name = task
         self.camera_size = camera_size
+        self.embodiment = resolve_embodiment(embodiment)
+        self.specs = resolve_modalities(modalities, self.embodiment)  # before the scene: errors come cheap
         self.sim_env = MossTableEnv(self.task, render=self.images, camera_size=camera_size)
-        self.specs = resolve_modalities(modalities)
         self.sensors = {}
-        for name, spec in self.specs.items():
-            adapter = spec.sensor_adapter("robosuite")(self.sim_env)
-            if adapter.dim != spec.dim:
-                raise ValueError(f"sensor adapter for '{name}' has dim {adapter.dim}, modality spec declares {spec.dim}")
-            self.sensors[name] = adapter
-            if getattr(adapter, "average_substeps", False):
-                self.sim_env.substep_hooks.append(adapter.substep)
+        self.raw_readings: dict[str, np.ndarray] = {}  # last reading before saturation, per modality
+        try:
+            for name, spec in self.specs.items():
+                adapter = build_adapter(name, spec, self.sim_env)
+                self.sensors[name] = adapter
+                if getattr(adapter, "average_substeps", False):
+                    self.sim_env.substep_hooks.append(lambda n=name, a=adapter: call_adapter(n, a.substep))
+        except Exception:
+            self.sim_env.close()
+            raise
         box = lambda d: spaces.Box(-np.inf, np.inf, shape=(d,), dtype=np.float32)  # noqa: E731
         obs = {"observation.state": box(STATE_DIM), "observation.environment_state": box(ENV_STATE_DIM)}
         obs.update({spec.key: box(spec.dim) for spec in self.specs.values()})
@@ -111,7 +131,10 @@ class MossSimEnv(gym.Env):
             "observation.environment_state": self.task.environment_state(self.sim_env),
         }
         for name, adapter in self.sensors.items():
-            obs[self.specs[name].key] = check_reading(name, adapter.read(), adapter.dim)
+            spec = self.specs[name]
+            raw = check_reading(name, call_adapter(name, adapter.read), adapter.dim)
+            self.raw_readings[name] = raw
+            obs[spec.key] = saturate(spec, raw)  # the device clips at its range (spec.range)
         if self.images:
             img = rs_obs["agentview_image"][::-1].copy()  # OpenGL rows run bottom-up
             obs["observation.images.agentview"] = img.astype(np.uint8)
@@ -127,8 +150,8 @@ class MossSimEnv(gym.Env):
         super().reset(seed=seed)
         self.task.rng = self.np_random
         rs_obs = self.sim_env.reset()
-        for adapter in self.sensors.values():
-            adapter.reset()  # also drops what the reset's settling substeps accumulated
+        for name, adapter in self.sensors.items():
+            call_adapter(name, adapter.reset)  # also drops what the reset's settling substeps accumulated
         self._t = 0
         return self._observe(rs_obs), self._info(self.task.status(self.sim_env))
 

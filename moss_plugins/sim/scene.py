@@ -51,7 +51,7 @@ class MossTableEnv(ManipulationEnv):
 
     def __init__(self, task, control_freq: int = 20, render: bool = False, camera_size: int = 84, seed=None):
         self.task = task
-        self.substep_hooks: list = []  # called before every physics substep (sensor filters)
+        self.substep_hooks: list = []  # called after every physics substep (sensor filters), see _update_observables
         self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
         super().__init__(
             robots="Panda",
@@ -89,8 +89,18 @@ class MossTableEnv(ManipulationEnv):
         super()._setup_references()
         self.task.setup_references(self)
 
-    def _pre_action(self, action, policy_step=False):
-        super()._pre_action(action, policy_step)
+    def _update_observables(self, force=False):
+        """robosuite calls this after every physics substep (``sim.step2()``) and, with force=True, at reset.
+
+        Substep hooks (the task's force accumulators, then the sensor adapters in modality order) run
+        here, after ``mj_step2``, because only then do ``data.contact`` and ``data.efc_force`` describe
+        the same solve.  robosuite's ``lite_physics`` splits each substep into ``mj_step1`` (collision:
+        a new contact list) -> ``_pre_action`` (ctrl) -> ``mj_step2`` (constraint solve); read in
+        ``_pre_action``, ``mj_contactForce`` indexed last substep's ``efc_force`` with this substep's
+        contact addresses and reported up to 63 kN on a pad that holds a block with 5 N."""
+        super()._update_observables(force)
+        if force:
+            return
         self.task.substep_update(self)  # every physics substep: forces the control-rate view would alias
         for hook in self.substep_hooks:
             hook()

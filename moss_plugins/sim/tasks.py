@@ -60,7 +60,7 @@ class Task:
         raise NotImplementedError
 
     def substep_update(self, env) -> None:
-        """Called before every physics substep (accumulate forces over the control step)."""
+        """Called after every physics substep (accumulate forces over the control step)."""
 
     def step_update(self, env) -> None:
         """Called after every control step (track latched events: breaking, peak force, wiped marks)."""

@@ -12,6 +12,54 @@ from __future__ import annotations
 
 import numpy as np
 
+from moss_core.specs import SpecError
+
+
+class SensorAdapterError(SpecError):
+    """A modality's sensor adapter is missing, cannot be imported, or raised; the message names the
+    modality, the plugin package that registered it and the adapter's "module:attr"."""
+
+
+def describe(modality: str, family: str = "robosuite") -> str:
+    """ "modality 'x' (package p, adapter mod:Cls)" for error messages."""
+    from moss_core.registry import REGISTRY
+
+    try:
+        entry = REGISTRY.entry("modalities", modality)
+    except Exception:
+        return f"modality '{modality}'"
+    target = entry.obj.sensors.get(family, "none")
+    return f"modality '{modality}' (package {entry.package}, {family} adapter {target})"
+
+
+def build_adapter(modality: str, spec, env, family: str = "robosuite"):
+    """``spec.sensor_adapter(family)(env)``, failures as one SensorAdapterError naming the plugin."""
+    if family not in spec.sensors:
+        raise SensorAdapterError(
+            f"{describe(modality, family)} cannot be simulated: its spec names no '{family}' sensor adapter "
+            f"(sensors={{{', '.join(sorted(spec.sensors))}}}); add sensors={{'{family}': 'pkg.module:Adapter'}}")
+    try:
+        adapter = spec.sensor_adapter(family)(env)
+    except Exception as exc:
+        raise SensorAdapterError(f"sensor adapter of {describe(modality, family)} failed to load: "
+                                 f"{type(exc).__name__}: {exc}") from exc
+    dim = getattr(adapter, "dim", None)
+    if dim != spec.dim:
+        raise SensorAdapterError(f"sensor adapter of {describe(modality, family)} has dim {dim}, "
+                                 f"the modality spec declares {spec.dim}")
+    return adapter
+
+
+def call_adapter(modality: str, method, *args):
+    """Run ``adapter.reset/read/substep``; an exception becomes one SensorAdapterError naming the plugin."""
+    try:
+        return method(*args)
+    except SensorAdapterError:
+        raise
+    except Exception as exc:
+        raise SensorAdapterError(f"sensor adapter of {describe(modality)} raised in {method.__name__}(): "
+                                 f"{type(exc).__name__}: {exc}") from exc
+
 
 class SensorAdapter:
     """Reads one modality from a robosuite env.
@@ -21,7 +69,7 @@ class SensorAdapter:
     read():   the current reading, ``np.ndarray [dim] float32``.
 
     Built-in adapters implement ``sample()`` (the instantaneous value) and set
-    ``average_substeps = True``: the env then calls ``substep()`` before every physics substep
+    ``average_substeps = True``: the env then calls ``substep()`` after every physics substep
     and ``read()`` returns the mean over the control step, like a sensor with an anti-aliasing
     low-pass at the control rate (contacts chatter faster than 20 Hz; a snapshot would alias).
     A third-party adapter may just override ``read()``.
@@ -53,6 +101,14 @@ class SensorAdapter:
             self._sum, self._count = None, 0
             return mean.astype(np.float32)
         return np.asarray(self.sample(), dtype=np.float32)
+
+
+def saturate(spec, value: np.ndarray) -> np.ndarray:
+    """``value [dim]`` clipped to the device's range (``spec.range``, a SensorRange); unchanged when None."""
+    if spec.range is None:
+        return value
+    bound = np.asarray(spec.range.bounds(spec.dim), dtype=value.dtype)
+    return np.clip(value, -bound, bound)
 
 
 def check_reading(name: str, value: np.ndarray, dim: int) -> np.ndarray:
