@@ -39,10 +39,12 @@ def measure(episodes: int, seed: int) -> dict:
         env = MossSimEnv(task)
         frames: dict[str, list[np.ndarray]] = {m: [] for m in env.specs}
         ok = 0
+        def keep(obs, action, frames=frames, specs=env.specs):
+            for m, sp in specs.items():
+                frames[m].append(obs[sp.key])
+
         for s in range(seed, seed + episodes):
-            info = run_expert(env, seed=s, on_frame=lambda obs, action: [frames[m].append(obs[sp.key])
-                                                                          for m, sp in env.specs.items()])
-            ok += bool(info["success"])
+            ok += bool(run_expert(env, seed=s, on_frame=keep)["success"])
         meta["expert_success"][task] = f"{ok}/{episodes}"
         for m, spec in env.specs.items():
             rng = getattr(spec, "range", None)
@@ -60,7 +62,7 @@ def measure(episodes: int, seed: int) -> dict:
             hit = {t: float(np.mean(np.any(np.abs(per_task[t][m]) >= sat * (1 - 1e-6), axis=1))) for t in TASK_NAMES}
             hit["all"] = float(np.mean(np.any(np.abs(pooled) >= sat * (1 - 1e-6), axis=1)))
             out["saturated_share"][m] = hit
-        out["meta"].setdefault("frames", {})[m] = int(len(pooled))
+        out["meta"].setdefault("frames", {})[m] = len(pooled)
     return out
 
 
@@ -72,7 +74,8 @@ def table(before: dict, after: dict) -> str:
         for i, ch in enumerate(info["channels"]):
             cells = [f"{b[k][i]:.3g}" if b else "-" for k in ("p50", "p99", "max")]
             cells += [f"{a[k][i]:.3g}" for k in ("p50", "p99", "max")]
-            lines.append(f"| {m} | {ch} | {info['units']} | " + " | ".join(cells) + " |")
+            units = info['units'].replace('|', '\\|')  # a pipe would split the markdown cell
+            lines.append(f"| {m} | {ch} | {units} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

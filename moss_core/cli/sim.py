@@ -14,6 +14,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(code=2)
 
 
+def _quiet(verbose: bool) -> None:
+    from moss_plugins.sim.verbosity import set_verbose
+
+    set_verbose(verbose)
+
+
 def _check_task(task: str) -> None:
     from moss_plugins.sim.tasks import TASKS
 
@@ -41,8 +47,10 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
+        verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
+        _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
             _fail(f"--episodes must be a positive int, got {episodes}")
@@ -83,17 +91,28 @@ def register(app: typer.Typer) -> None:
         dead: List[str] = typer.Option([], "--dead", help="sensor treated as failed (stream masked, reading zeroed)"),
         zero: List[str] = typer.Option([], "--zero", help="sensor whose reading is zeroed (stream kept)"),
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
-        rerun: Optional[Path] = typer.Option(None, "--rerun", help="also record the first episode (seed --seed) "
-                                             "to this .rrd: signals, predicted futures, attention, events"),
+        rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
+                                             "is evaluated to this .rrd: signals, predicted futures, attention, events"),
+        modality: List[str] = typer.Option([], "--modality", help="extra registered modality for the env to observe "
+                                           "(the checkpoint's embodiment and streams are always there)"),
+        verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
+        _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
             _fail(f"--episodes must be a positive int, got {episodes}")
         if not checkpoint.exists():
             _fail(f"checkpoint {checkpoint} does not exist")
-        from moss_plugins.sim.evaluate import evaluate
+        from moss_core.policy import MossPolicy
+        from moss_plugins.sim.evaluate import EvalWorkerError, evaluate
 
+        try:  # in this process, before any worker starts: a broken checkpoint is one line, at once
+            policy = MossPolicy.from_checkpoint(checkpoint)
+        except (KeyError, ValueError, FileNotFoundError) as exc:
+            _fail(str(exc).strip("'\""))
+        except Exception as exc:  # a corrupt file the loader does not name (safetensors, torch)
+            _fail(f"cannot load checkpoint {checkpoint}: {type(exc).__name__}: {exc}")
         with _progress() as bar:
             job = bar.add_task(f"eval {task}", total=episodes, last="")
             ok = [0]
@@ -104,15 +123,9 @@ def register(app: typer.Typer) -> None:
                 bar.update(job, last=f"{ok[0]}/{i + 1} ok" + ("" if rec["success"] else f", last: {rec['failure']}"))
 
             try:
-                if workers > 1:
-                    policy = str(checkpoint)
-                else:
-                    from moss_core.policy import MossPolicy
-
-                    policy = MossPolicy.from_checkpoint(checkpoint)
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
-                               workers=workers, on_episode=tick)
-            except (KeyError, ValueError, FileNotFoundError) as exc:
+                               modalities=modality, workers=workers, on_episode=tick, rerun=rerun)
+            except (KeyError, ValueError, FileNotFoundError, EvalWorkerError) as exc:
                 _fail(str(exc).strip("'\""))
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
@@ -127,9 +140,6 @@ def register(app: typer.Typer) -> None:
             tmp.replace(out)
             typer.echo(f"results written to {out}")
         if rerun is not None:
-            from moss_core.policy import MossPolicy
-            from moss_plugins.sim.recording import record_episode
-
-            rec = record_episode(MossPolicy.from_checkpoint(checkpoint), task, seed, rerun, n_action_steps, dead, zero)
+            rec = res["per_episode"][0]
             typer.echo(f"recording of seed {seed} ({'success' if rec['success'] else rec['failure']}) written to "
                        f"{rerun}; open it with: rerun {rerun}")

@@ -14,6 +14,10 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from moss_plugins.sim import verbosity
+
+verbosity.install()  # before robosuite's first import: its per-env INFO / WARNING lines only with --verbose
+
 TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe")
 
 

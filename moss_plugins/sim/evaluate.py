@@ -14,14 +14,18 @@ observation dict plus ``"task"`` (the instruction string).  ``dead`` marks senso
 (the model still believes the sensor works).
 
 Evaluation seeds start at ``seed`` (default 1000) so they never repeat the collection seeds (0..).
-With ``workers > 1`` episodes run in forked processes; pass a checkpoint path (str) as the policy
-to have each worker load its own copy.
+``policy`` may be a checkpoint path: it is loaded (and so validated) once, in this process.  With
+``workers > 1`` episodes run in forked ``ProcessPoolExecutor`` workers that inherit the loaded
+policy; a worker that dies stops the evaluation at once (EvalWorkerError).  The env's sensors
+follow the policy's checkpoint (its embodiment and streams); a stream the sim cannot provide
+(no robosuite adapter) is named before any episode runs.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 from collections import Counter
+from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -94,17 +98,25 @@ def summarize(task: str, records: list[dict[str, Any]], **settings: Any) -> dict
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(policy, task: str, modalities: Sequence[str]) -> None:
+class EvalWorkerError(RuntimeError):
+    """An evaluation worker process died (killed, out of memory, a crash in native code)."""
+
+
+def _load(policy):
+    if isinstance(policy, (str, Path)):
+        from moss_core.policy import MossPolicy
+
+        return MossPolicy.from_checkpoint(policy)
+    return policy
+
+
+def _worker_init(policy, task: str, env_kwargs: dict) -> None:
     import torch
 
     torch.set_num_threads(1)
-    if isinstance(policy, str):
-        from moss_core.policy import MossPolicy
-
-        policy = MossPolicy.from_checkpoint(policy)
     from moss_plugins.sim.env import MossSimEnv
 
-    _WORKER.update(policy=policy, env=MossSimEnv(task, modalities=modalities))
+    _WORKER.update(policy=_load(policy), env=MossSimEnv(task, **env_kwargs))
 
 
 def _worker_run(args) -> dict[str, Any]:
@@ -112,12 +124,38 @@ def _worker_run(args) -> dict[str, Any]:
     return run_episode(_WORKER["env"], _WORKER["policy"], seed, n, dead, zero)
 
 
+def check_env_sensors(task: str, env_kwargs: dict) -> None:
+    """Fail before any episode when the env cannot provide what the policy needs: an unknown
+    modality, one without a robosuite adapter, an adapter that does not import, a non-sim embodiment."""
+    from moss_plugins.sim.env import resolve_modalities
+    from moss_plugins.sim.sensors.adapter import SensorAdapterError, describe
+
+    for name, spec in resolve_modalities(env_kwargs.get("modalities", ()), env_kwargs.get("embodiment", "robosuite_panda")).items():
+        if "robosuite" not in spec.sensors:
+            raise SensorAdapterError(f"the policy needs {describe(name)}, which the sim cannot provide: its spec names "
+                                     f"no 'robosuite' sensor adapter (sensors={{{', '.join(sorted(spec.sensors))}}})")
+        try:
+            spec.sensor_adapter("robosuite")
+        except Exception as exc:
+            raise SensorAdapterError(f"the policy needs {describe(name)}, whose adapter does not import: "
+                                     f"{type(exc).__name__}: {exc}") from None
+
+
 def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_action_steps: int = 8,
              dead: Iterable[str] = (), zero: Iterable[str] = (), modalities: Sequence[str] = (),
-             workers: int = 1, on_episode: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
+             workers: int = 1, on_episode: Callable[[int, dict], None] | None = None,
+             rerun: str | Path | None = None, torch_threads: int | None = 1) -> dict[str, Any]:
     """Run ``episodes`` episodes (seeds seed..seed+episodes-1) -> summary dict (JSON-able).
 
-    on_episode(i, record) is called as each episode finishes (progress bars)."""
+    policy:    a MossPolicy-like object, or a checkpoint path (loaded here first, so a broken
+               checkpoint fails at once; with ``workers > 1`` each forked worker loads its own copy).
+    modalities: extra sensors; the env always carries the policy's embodiment and streams.
+    rerun:     record the first episode (seed ``seed``) to this .rrd while it is evaluated; its
+               result counts like any other.
+    torch_threads: intra-op threads while evaluating in this process (None: leave torch as it is);
+               workers always use 1.
+    on_episode(i, record) is called as each episode finishes (progress bars).
+    A worker that dies raises EvalWorkerError at once, naming the seeds it left unfinished."""
     from moss_plugins.sim.env import make_task
 
     make_task(task)  # unknown task -> KeyError listing the known ones
@@ -125,30 +163,89 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
         raise ValueError(f"episodes must be a positive int, got {episodes}")
     if n_action_steps <= 0:
         raise ValueError(f"n_action_steps must be a positive int, got {n_action_steps}")
+    if workers <= 0:
+        raise ValueError(f"workers must be a positive int, got {workers}")
     dead, zero = tuple(dead), tuple(zero)
+    policy = _load(policy)  # in the parent: a broken checkpoint fails here, once, with its own message
+    from moss_plugins.sim.recording import policy_env_kwargs
+
+    env_kwargs = policy_env_kwargs(policy, modalities)
+    check_env_sensors(task, env_kwargs)
     jobs = [(seed + i, n_action_steps, dead, zero) for i in range(episodes)]
-    records: list[dict[str, Any]] = []
-    if workers <= 1:
-        if isinstance(policy, str):
-            from moss_core.policy import MossPolicy
+    records: dict[int, dict[str, Any]] = {}
 
-            policy = MossPolicy.from_checkpoint(policy)
-        from moss_plugins.sim.env import MossSimEnv
+    def done(i: int, rec: dict[str, Any]) -> None:
+        records[i] = rec
+        if on_episode:
+            on_episode(i, rec)
 
-        env = MossSimEnv(task, modalities=modalities)
-        try:
-            for i, job in enumerate(jobs):
-                records.append(run_episode(env, policy, *job))
-                if on_episode:
-                    on_episode(i, records[-1])
-        finally:
-            env.close()
-    else:
-        ctx = mp.get_context("fork")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(policy, task, tuple(modalities))) as pool:
-            for i, rec in enumerate(pool.imap(_worker_run, jobs)):
-                records.append(rec)
-                if on_episode:
-                    on_episode(i, rec)
-    return summarize(task, records, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
-                     modalities=list(modalities))
+    import torch
+
+    threads = torch.get_num_threads()
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    try:
+        if workers <= 1 or episodes - (rerun is not None) <= 0:
+            _evaluate_here(policy, task, jobs, env_kwargs, rerun, done)
+        else:
+            _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done)
+    finally:
+        torch.set_num_threads(threads)
+    ordered = [records[i] for i in range(episodes)]
+    return summarize(task, ordered, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
+                     modalities=list(env_kwargs["modalities"]))
+
+
+def _record_first(policy, task, job, env_kwargs, rerun) -> dict[str, Any]:
+    from moss_plugins.sim.recording import make_recording_env, run_recorded_episode
+
+    env = make_recording_env(task, True, **env_kwargs)
+    try:
+        seed, n_action_steps, dead, zero = job
+        return run_recorded_episode(env, policy, seed, rerun, n_action_steps, dead, zero)
+    finally:
+        env.close()
+
+
+def _evaluate_here(policy, task, jobs, env_kwargs, rerun, done) -> None:
+    from moss_plugins.sim.env import MossSimEnv
+
+    first = 0
+    if rerun is not None:
+        done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun))
+        first = 1
+    if first >= len(jobs):
+        return
+    env = MossSimEnv(task, **env_kwargs)
+    try:
+        for i in range(first, len(jobs)):
+            done(i, run_episode(env, policy, *jobs[i]))
+    finally:
+        env.close()
+
+
+def _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done) -> None:
+    """Episodes on forked worker processes; the recorded first episode (if any) runs here meanwhile."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    first = 1 if rerun is not None else 0
+    ctx = mp.get_context("fork")
+    # a forked worker inherits the parent's loaded (and validated) policy: no second load, no pickling
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                               initargs=(policy, task, env_kwargs))
+    try:
+        futures = {pool.submit(_worker_run, jobs[i]): i for i in range(first, len(jobs))}
+        if rerun is not None:
+            done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun))
+        for future, i in futures.items():  # in seed order
+            try:
+                rec = future.result()
+            except BrokenProcessPool:
+                left = sorted(jobs[j][0] for f, j in futures.items() if not f.done() or f.exception() is not None)
+                raise EvalWorkerError(
+                    f"an evaluation worker stopped (killed, crashed or failed to start); unfinished seeds "
+                    f"{left[0]}..{left[-1]} ({len(left)} episodes); nothing was retried") from None
+            done(i, rec)
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
