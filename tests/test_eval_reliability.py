@@ -120,3 +120,17 @@ def test_evaluation_runs_on_one_torch_thread_and_restores(monkeypatch):
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_robosuite_log_lines_only_with_verbose(tmp_path):
+    import subprocess
+
+    def collect(*extra):
+        return subprocess.run([sys.executable, "-m", "moss_core.cli", "collect", "--task", "SortByWeight", "--episodes",
+                               "1", "--out", str(tmp_path / f"d{len(extra)}"), *extra],
+                              capture_output=True, text=True, timeout=300)
+
+    quiet, loud = collect(), collect("--verbose")
+    assert quiet.returncode == 0 and loud.returncode == 0, quiet.stderr + loud.stderr
+    assert "[robosuite" not in quiet.stdout + quiet.stderr
+    assert "[robosuite" in loud.stderr  # controller configuration, macro file

@@ -3,7 +3,7 @@
 robosuite logs through the ``robosuite_logs`` logger: macro-file and optional-package warnings at
 import, the controller configuration it loads for every env.  A filter on that logger, installed
 before robosuite is first imported (``moss_plugins.sim`` does it on import), holds back everything
-below ERROR unless verbose; ``moss collect`` / ``moss eval`` / ``moss experiment`` take ``--verbose``.
+below ERROR unless verbose; ``moss collect`` and ``moss eval`` take ``--verbose``.
 """
 
 from __future__ import annotations
