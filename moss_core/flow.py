@@ -11,6 +11,7 @@ convention, by default with one shared tau (paper §3.3).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -42,6 +43,19 @@ class FlowConvention:
         if self.name == "clean_at_one":
             return [(k / num_steps, 1.0 / num_steps) for k in range(num_steps)]
         return [(1.0 - k / num_steps, -1.0 / num_steps) for k in range(num_steps)]
+
+    def integrate(self, velocity: Callable[[float, dict[str, Tensor]], dict[str, Tensor]],
+                  x: dict[str, Tensor], num_steps: int) -> dict[str, Tensor]:
+        """The one denoising loop: Euler from noise to data over ``schedule(num_steps)``.
+
+        x: named noisy samples at the noise end ({"action": A [B, H, A], m: [B, H, d], ...});
+        velocity(tau_k, x) -> velocities for some of those names; each named sample takes
+        x += dt * v (a name without a velocity is carried unchanged) -> the samples at the
+        data end."""
+        for tau_k, dt in self.schedule(num_steps):
+            v = velocity(tau_k, x)
+            x = {**x, **{k: x[k] + dt * v[k].to(x[k].dtype) for k in v}}
+        return x
 
     @property
     def clean_time(self) -> float:

@@ -8,13 +8,60 @@ stream after the existing members leaves their positions untouched.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV, block_causal_mask, joint_attention
-from moss_core.experts.base import LayerKV, Member, MemberTokens
+
+
+@dataclass
+class MemberTokens:
+    """A member's tokens for one pass.
+
+    x:           [B, T, D] token embeddings (None for a member served from the K/V cache)
+    valid:       [B, T] bool (False: padding, or an absent sensor's stream)
+    ar:          [T] int block-causal flags (see moss_core.attention); zeros = bidirectional
+    cond:        per-member conditioning passed to every block (AdaLN time embedding,
+                 cross-attention memory, ...)
+    readout_len: how many trailing tokens ``readout`` reads (the future window H of a
+                 physical stream; 0 when there are none)
+    """
+
+    x: Tensor | None
+    valid: Tensor
+    ar: Tensor
+    cond: Any = None
+    readout_len: int = 0
+
+
+class MixtureBlock(nn.Module):
+    """One layer of one member.  ``joint`` blocks implement qkv/finish, local ones forward."""
+
+    joint: bool = True
+
+    def qkv(self, x: Tensor, cond: Any, positions: Tensor) -> MemberQKV:
+        """x [B, T, D], positions [B, T] -> q [B, T, N, H], k, v [B, T, K, H]."""
+        raise NotImplementedError
+
+    def finish(self, x: Tensor, attn: Tensor, cond: Any) -> Tensor:
+        """x [B, T, D] (block input), attn [B, T, N*H] (this member's slice of the joint
+        attention) -> block output [B, T, D]."""
+        raise NotImplementedError
+
+    def forward(self, x: Tensor, cond: Any) -> Tensor:  # local blocks
+        raise NotImplementedError
+
+
+@dataclass
+class LayerKV:
+    """Cached keys/values of one static member, per layer ([B, S, K, H] each)."""
+
+    k: list[Tensor] = field(default_factory=list)
+    v: list[Tensor] = field(default_factory=list)
 
 
 @dataclass
@@ -25,14 +72,15 @@ class MixtureResult:
 
 
 def run_mixture(
-    members: list[Member],
+    members: Sequence[nn.Module],
     tokens: list[MemberTokens],
     cache: list[LayerKV | None] | None = None,
     capture: bool = False,
 ) -> MixtureResult:
     """Run all members through all layers.
 
-    members: the mixture, same depth and block kinds per layer (asserted).
+    members: the mixture (``moss_core.experts.base.Member``: ``blocks``, ``static``), same
+             depth and block kinds per layer (asserted).
     tokens:  per member, from ``member.embed``.  A member whose entry in ``cache`` is given
              contributes its cached keys/values and no queries (its x may be None).
     cache:   per member LayerKV or None.  When None, K/V of ``static`` members are recorded
@@ -71,25 +119,20 @@ def run_mixture(
         if kinds == {False}:
             xs = [x if c is not None else b(x, t.cond) for b, x, t, c in zip(blocks, xs, tokens, cached)]
             continue
-        parts, carries = [], []
+        parts = []
         for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached)):
             if c is not None:
                 parts.append(MemberQKV(None, c.k[joint_index], c.v[joint_index]))
-                carries.append(None)
                 continue
             a, e = bounds[i]
-            qkv, carry = b.qkv(x, t.cond, positions[:, a:e])
+            qkv = b.qkv(x, t.cond, positions[:, a:e])
             parts.append(qkv)
-            carries.append(carry)
             if new_cache[i] is not None:
                 new_cache[i].k.append(qkv.k)
                 new_cache[i].v.append(qkv.v)
         outs, mass = joint_attention(parts, mask, capture=capture)
         if mass is not None:
             attention.append(mass)
-        xs = [
-            x if o is None else b.finish(x, o, carry, t.cond)
-            for b, x, o, carry, t in zip(blocks, xs, outs, carries, tokens)
-        ]
+        xs = [x if o is None else b.finish(x, o, t.cond) for b, x, o, t in zip(blocks, xs, outs, tokens)]
         joint_index += 1
     return MixtureResult(hidden=xs, cache=new_cache if record else list(cached), attention=attention)

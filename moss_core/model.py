@@ -38,6 +38,7 @@ from moss_core.mixture import run_mixture
 from moss_core.specs import ModalitySpec
 
 VARIANTS = ("moss", "single_stream", "base")
+ACTION = "<action>"  # the action chunk's key among the samples being denoised (no modality name has "<")
 
 
 @dataclass(frozen=True)
@@ -317,17 +318,22 @@ class MossModel(nn.Module):
         if self.config.future_prediction:
             fut = {m: torch.randn(B, H, s.dim, generator=generator, device=dev, dtype=dt_) for m, s in self.streams.items()}
         cache, attn = None, None
-        for tau_k, dt in self.flow.schedule(n):
+
+        def velocity(tau_k: float, x: dict[str, Tensor]) -> dict[str, Tensor]:
+            nonlocal cache, attn
             tau = torch.full((B,), tau_k, device=dev, dtype=dt_)
-            v_act, v_phy, res = self.velocity(batch, ctx, x, tau, fut, {m: tau for m in self.streams}, cache, capture)
+            futures = {m: x[m] for m in fut}
+            v_act, v_phy, res = self.velocity(batch, ctx, x[ACTION], tau, futures, {m: tau for m in self.streams},
+                                              cache, capture)
             cache = res.cache if cache_static else None
-            x = x + dt * v_act
-            fut = {m: fut[m] + dt * v_phy[m] for m in v_phy}
             if capture:
                 attn = res.attention if attn is None else [a + b for a, b in zip(attn, res.attention)]
+            return {ACTION: v_act, **v_phy}
+
+        out = self.flow.integrate(velocity, {ACTION: x, **fut}, n)
         if attn is not None:
             attn = [a / n for a in attn]
-        return SampleOutput(x[..., : self.config.action_dim], fut, attn, self.member_names)
+        return SampleOutput(out[ACTION][..., : self.config.action_dim], {m: out[m] for m in fut}, attn, self.member_names)
 
     # -- weights -----------------------------------------------------------------------------
     def save_pretrained(self, out_dir) -> None:

@@ -12,14 +12,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from moss_core.checkpoints.gr00t import (
-    CheckpointError,
-    gr00t_from_checkpoint,
-    load_gr00t_n15,
-    save_gr00t_n15,
-)
 from moss_core.experts.base import Observation
-from moss_core.experts.gr00t_n15 import GR00T_N15, discretise
+from moss_core.experts.gr00t_n15.conversion import CheckpointError
+from moss_core.experts.gr00t_n15.modeling import GR00T_N15, discretise
 from moss_core.mixture import run_mixture
 from tests.reference import gr00t_reference as ref
 
@@ -80,7 +75,7 @@ def loaded(weights, tmp_path_factory):
     folder = tmp_path_factory.mktemp("ckpt")
     backbone = {"backbone.eagle_model.vision_model.w": torch.zeros(3, 2), "backbone.eagle_linear.weight": torch.zeros(2)}
     write_sharded(folder, {**weights, **backbone})
-    expert, report = gr00t_from_checkpoint(folder)
+    expert, report = GR00T_N15.from_checkpoint(folder, dtype=None)
     return expert.eval(), report, folder
 
 
@@ -163,17 +158,17 @@ def test_sample_time_is_shifted_beta():
 
 def test_round_trip_is_bit_identical(loaded, tmp_path):
     expert, _, folder = loaded
-    save_gr00t_n15(expert, tmp_path / "a", max_shard_bytes=20_000)
+    expert.save_checkpoint(tmp_path / "a", max_shard_bytes=20_000)
     assert (tmp_path / "a" / "model.safetensors.index.json").exists()
-    again, report = gr00t_from_checkpoint(tmp_path / "a")
+    again, report = GR00T_N15.from_checkpoint(tmp_path / "a", dtype=None)
     assert report.config_source == "config.json" and report.skipped == []
     assert again.config == expert.config
     a, b = expert.state_dict(), again.state_dict()
     assert a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
-    _, original, _ = load_gr00t_n15(folder)
+    _, original, _ = GR00T_N15.read_checkpoint(folder)
     assert all(torch.equal(original[k], b[k]) for k in original)
-    save_gr00t_n15(again, tmp_path / "b")  # single file
-    _, single, _ = load_gr00t_n15(tmp_path / "b" / "model.safetensors")
+    again.save_checkpoint(tmp_path / "b")  # single file
+    _, single, _ = GR00T_N15.read_checkpoint(tmp_path / "b" / "model.safetensors")
     assert all(torch.equal(single[k], b[k]) for k in b)
 
 
@@ -181,7 +176,7 @@ def test_missing_tensor_names_it(weights, tmp_path):
     broken = {k: v for k, v in weights.items() if k != "action_head.model.transformer_blocks.1.attn1.to_v.bias"}
     write_sharded(tmp_path, broken)
     with pytest.raises(CheckpointError, match=r"missing: action_head\.model\.transformer_blocks\.1\.attn1\.to_v\.bias"):
-        load_gr00t_n15(tmp_path)
+        GR00T_N15.read_checkpoint(tmp_path)
 
 
 def test_wrong_shape_names_tensor_and_both_shapes(weights, tmp_path):
@@ -189,19 +184,19 @@ def test_wrong_shape_names_tensor_and_both_shapes(weights, tmp_path):
     broken["action_head.action_encoder.W3.W"] = torch.zeros(3, 32, 31)
     write_sharded(tmp_path, broken)
     with pytest.raises(CheckpointError, match=r"action_head\.action_encoder\.W3\.W.*\[3, 32, 31\].*\[3, 32, 32\]"):
-        load_gr00t_n15(tmp_path)
+        GR00T_N15.read_checkpoint(tmp_path)
 
 
 def test_lerobot_prefix_and_shape_inference(weights, tmp_path):
     """No config.json: layers, widths, embodiments from shapes, heads from head_dim."""
     write_sharded(tmp_path, {"_groot_model." + k: v for k, v in weights.items()}, config=False)
-    cfg, state, report = load_gr00t_n15(tmp_path, head_dim=8, vl_head_dim=12)
+    cfg, state, report = GR00T_N15.read_checkpoint(tmp_path, head_dim=8, vl_head_dim=12)
     assert report.prefix == "_groot_model." and report.config_source == "shapes"
     assert (cfg.num_layers, cfg.num_heads, cfg.head_dim, cfg.vl_layers, cfg.vl_heads) == (4, 4, 8, 2, 2)
     assert (cfg.cond_dim, cfg.hidden_size, cfg.action_dim, cfg.state_dim, cfg.num_embodiments) == (24, 40, 7, 9, 3)
     assert torch.equal(state["vlln.weight"], weights["action_head.vlln.weight"])
     with pytest.raises(CheckpointError, match="not a multiple of head_dim 7"):
-        load_gr00t_n15(tmp_path, head_dim=7)
+        GR00T_N15.read_checkpoint(tmp_path, head_dim=7)
 
 
 def test_padded_features_are_masked(loaded):
@@ -263,7 +258,8 @@ def test_mirror_matches_architecture_and_trains():
     # an absent stream is masked out: the action velocity equals the bare expert's
     with torch.no_grad():
         absent = torch.zeros(2, dtype=torch.bool)
-        t_off = stream.embed(ctx, torch.randn(2, 16, 30), tau, past=torch.randn(2, 16, expert.width), present=absent)
+        t_off = stream.embed(ctx, torch.randn(2, 16, 30), tau, past=torch.randn(2, 16, expert.width))
+        t_off.valid = t_off.valid & absent[:, None]  # what PhysicalStream.embed does for present=False
         off = run_mixture([action, stream], [t_act, t_off])
         bare = action.readout(run_mixture([action], [t_act]).hidden[0], t_act)
         torch.testing.assert_close(action.readout(off.hidden[0], t_act), bare, atol=1e-5, rtol=1e-5)
@@ -290,7 +286,7 @@ def test_mirror_past_only_pass():
     obs = Observation(torch.randn(2, 5, 64), torch.ones(2, 5, dtype=torch.bool), torch.randn(2, 64), torch.tensor([0, 1]))
     ctx, past = expert.observe(obs), torch.randn(2, 16, expert.width)
     tokens = stream.embed(ctx, None, None, past=past)
-    assert torch.equal(tokens.x, past) and tokens.cond.readout_len == 0
+    assert torch.equal(tokens.x, past) and tokens.readout_len == 0
     clean = stream.embed(ctx, None, torch.ones(2), past=past)
     assert torch.equal(tokens.cond.temb, clean.cond.temb)
     with pytest.raises(ValueError, match="no future tokens"):

@@ -8,9 +8,9 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from moss_core.checkpoints.pi0 import CheckpointError, load_pi0, save_pi0
 from moss_core.experts.base import Observation
-from moss_core.experts.pi0 import PI0, PI0Config
+from moss_core.experts.pi0.conversion import CheckpointError
+from moss_core.experts.pi0.modeling import PI0, PI0Config
 from moss_core.flow import NOISE_AT_ONE
 from moss_core.mixture import run_mixture
 from tests.reference import pi0_reference as ref
@@ -70,7 +70,7 @@ def weights():
 @pytest.fixture(scope="module")
 def loaded(weights, tmp_path_factory):
     folder = write_sharded(weights, tmp_path_factory.mktemp("ckpt"))
-    return load_pi0(folder / "model.safetensors.index.json")
+    return PI0.from_checkpoint(folder / "model.safetensors.index.json")
 
 
 def test_loaded_config_and_report(loaded):
@@ -102,7 +102,7 @@ def test_ten_step_sample_matches_reference(weights, loaded):
     expert, _ = loaded
     prefix, mask, state, _, _ = inputs(seed=2)
     noise = torch.randn(2, DIMS["horizon"], DIMS["action_dim"], generator=torch.Generator().manual_seed(3))
-    ours = expert.sample_actions(obs_of(prefix, mask, state), noise=noise)
+    ours = expert.sample(obs_of(prefix, mask, state), noise=noise)
     theirs = ref.sample(weights, DIMS, "model_language_model", prefix, mask, state, noise, num_steps=10)
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
     assert not torch.allclose(ours, noise, atol=1e-2)  # it did integrate
@@ -112,9 +112,9 @@ def test_both_lm_layouts_and_unprefixed_keys_load_the_same(weights, loaded, tmp_
     expert, _ = loaded
     new, old = ref.LM["model_language_model"], ref.LM["language_model_model"]
     renamed = {k.replace(new, old): v for k, v in weights.items()}
-    other, report = load_pi0(write_sharded(renamed, tmp_path / "old", shards=3))
+    other, report = PI0.from_checkpoint(write_sharded(renamed, tmp_path / "old", shards=3))
     assert report.layout == "language_model_model"
-    bare, _ = load_pi0(write_sharded(weights, tmp_path / "bare", drop_model_prefix=True))
+    bare, _ = PI0.from_checkpoint(write_sharded(weights, tmp_path / "bare", drop_model_prefix=True))
     reference = expert.state_dict()
     for model in (other, bare):
         assert all(torch.equal(reference[k], v) for k, v in model.state_dict().items())
@@ -122,28 +122,28 @@ def test_both_lm_layouts_and_unprefixed_keys_load_the_same(weights, loaded, tmp_
 
 def test_round_trip_is_bit_identical(weights, loaded, tmp_path):
     expert, _ = loaded
-    sharded = save_pi0(expert, tmp_path / "a", max_shard_bytes=20_000)
+    sharded = expert.save_checkpoint(tmp_path / "a", max_shard_bytes=20_000)
     assert len(list(sharded.glob("model-*.safetensors"))) > 1 and (sharded / "model.safetensors.index.json").exists()
-    again, report = load_pi0(sharded)
+    again, report = PI0.from_checkpoint(sharded)
     assert report.unused == {}
     for k, v in expert.state_dict().items():
         assert torch.equal(v, again.state_dict()[k]), k
     assert again.config == expert.config
     # and the saved tensors are the checkpoint's own bytes under the same keys
-    single = save_pi0(again, tmp_path / "b", layout="model_language_model")
+    single = again.save_checkpoint(tmp_path / "b", layout="model_language_model")
     from safetensors.torch import load_file
 
     saved = load_file(single / "model.safetensors")
     assert set(saved) <= set(weights)
     assert all(torch.equal(saved[k], weights[k]) for k in saved)
-    from_file, _ = load_pi0(single / "model.safetensors")  # a single file path works too
+    from_file, _ = PI0.from_checkpoint(single / "model.safetensors")  # a single file path works too
     assert all(torch.equal(v, from_file.state_dict()[k]) for k, v in expert.state_dict().items())
 
 
 def test_missing_tensors_are_listed(weights, tmp_path):
     broken = {k: v for k, v in weights.items() if ".layers.1.mlp.up_proj" not in k and "action_out_proj.bias" not in k}
     with pytest.raises(CheckpointError) as err:
-        load_pi0(write_sharded(broken, tmp_path / "m"))
+        PI0.from_checkpoint(write_sharded(broken, tmp_path / "m"))
     msg = str(err.value)
     assert "missing 3 tensor" in msg and "gemma_expert.model.layers.1.mlp.up_proj.weight" in msg
     assert "language_model.layers.1.mlp.up_proj.weight" in msg and "model.action_out_proj.bias" in msg
@@ -154,13 +154,13 @@ def test_shape_mismatch_names_tensor_and_shapes(weights, tmp_path):
     key = "model.paligemma_with_expert.gemma_expert.model.layers.1.self_attn.v_proj.weight"
     bad[key] = torch.zeros(16, 24)
     with pytest.raises(CheckpointError, match=r"v_proj\.weight has shape \[16, 24\], the config needs \[8, 24\]"):
-        load_pi0(write_sharded(bad, tmp_path / "s"))
+        PI0.from_checkpoint(write_sharded(bad, tmp_path / "s"))
     with pytest.raises(CheckpointError, match=r"state_proj\.weight has shape \[24, 6\].*needs \[24, 7\]"):
-        load_pi0(write_sharded(weights, tmp_path / "c", config={**LEROBOT_CONFIG, "max_state_dim": 7}))
+        PI0.from_checkpoint(write_sharded(weights, tmp_path / "c", config={**LEROBOT_CONFIG, "max_state_dim": 7}))
 
 
 def test_config_inferred_from_shapes_without_config_json(weights, tmp_path):
-    expert, report = load_pi0(write_sharded(weights, tmp_path / "n", config=None), horizon=4)
+    expert, report = PI0.from_checkpoint(write_sharded(weights, tmp_path / "n", config=None), horizon=4)
     assert report.config_source == "shapes"
     assert expert.config.prefix.num_heads == 2 and expert.config.expert.num_kv_heads == 1
     assert expert.config.expert.head_dim == 8 and expert.config.expert.depth == 2
@@ -227,8 +227,10 @@ def test_mirror_shapes_config_and_gradients():
     torch.testing.assert_close(result.hidden[0], bare[0], rtol=0, atol=1e-6)
     torch.testing.assert_close(result.hidden[1][:, 0], bare[1][:, 0], rtol=0, atol=1e-6)
     assert not torch.allclose(result.hidden[1][:, 1:], bare[1][:, 1:])
-    # an absent sensor (present=False) is masked out: the actions are pi0's again
-    absent = stream.embed(ctx, future, t, past=past, present=torch.tensor([False, True]))
+    # an absent sensor is masked out (PhysicalStream.embed ands present [B] into the
+    # validity, as here): the actions are pi0's again
+    absent = stream.embed(ctx, future, t, past=past)
+    absent.valid = absent.valid & torch.tensor([False, True])[:, None]
     masked = run_mixture(members, tokens[:2] + [absent]).hidden
     torch.testing.assert_close(masked[1][0], bare[1][0], rtol=0, atol=1e-6)
     assert not torch.allclose(masked[1][1], bare[1][1])

@@ -5,14 +5,12 @@ import pytest
 import torch
 
 from moss_core.builder import build_policy, example_batch
-from moss_core.checkpoints.gr00t import save_gr00t_n15
-from moss_core.checkpoints.pi0 import save_pi0
 from moss_core.model import MossModel
 from moss_core.registry import REGISTRY
 
 SAVERS = {
-    "gr00t_n15": lambda e, d: save_gr00t_n15(e, d, max_shard_bytes=200_000),  # sharded, with an index
-    "pi0": lambda e, d: save_pi0(e, d, max_shard_bytes=200_000),
+    "gr00t_n15": lambda e, d: e.save_checkpoint(d, max_shard_bytes=200_000),  # sharded, with an index
+    "pi0": lambda e, d: e.save_checkpoint(d, max_shard_bytes=200_000),
 }
 
 

@@ -17,7 +17,9 @@ import torch
 from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV
-from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, MixtureBlock, PhysicalMember
+from moss_core.experts.base import (
+    ActionExpert, ActionMember, ExpertConfig, Member, MemberTokens, MixtureBlock, PhysicalMember,
+)
 from moss_core.flow import CLEAN_AT_ONE
 
 
@@ -52,54 +54,61 @@ class Block(MixtureBlock):
     def qkv(self, x, cond, positions):
         B, T, _ = x.shape
         q, k, v = self.qkv_proj(self.norm1(x)).reshape(B, T, 3, self.n, self.h).unbind(2)
-        return MemberQKV(q, k, v), None
+        return MemberQKV(q, k, v)
 
-    def finish(self, x, attn, carry, cond):
+    def finish(self, x, attn, cond):
         x = x + self.out(attn)
         return x + self.mlp(self.norm2(x))
 
 
-class TinyMember(PhysicalMember):
-    """Used both as the action member and (mirrored) as a physical stream."""
+class TinyStream(PhysicalMember):
+    """A mirrored physical stream.  PhysicalMember.embed validates the inputs and lays out
+    [past tokens, future tokens]; this class says how the noisy future becomes tokens and
+    how the prediction head's hidden is read."""
 
     def __init__(self, cfg: TinyConfig, dim: int):
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.dim, self.horizon, self.width = cfg, dim, cfg.horizon, cfg.width
         self.inp = nn.Linear(dim, cfg.width)
         self.time = nn.Linear(cfg.width, cfg.width)
         self.cond = nn.Linear(cfg.cond_dim, cfg.width)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width)
 
-    def embed(self, ctx, noisy, tau, past=None, extra=None, extra_valid=None):
-        """past [B, Tp, D] (streams), extra [B, Te, D] + extra_valid [B, Te] (single-stream
-        baseline tokens), noisy [B, H, d] with tau [B] -> tokens."""
-        h = ctx  # pooled h_t [B, Dh]
-        parts, valid = [], []
-        B = h.shape[0]
-        if past is not None:
-            parts.append(past)
-            valid.append(torch.ones(B, past.shape[1], dtype=torch.bool))
+    def embed_future(self, ctx, noisy, tau):
+        """noisy [B, H, d], tau [B] -> [B, H, D], conditioned on the pooled h_t (ctx [B, Dh])."""
+        return self.inp(noisy) + self.time(time_features(tau, self.cfg.width))[:, None] + self.cond(ctx)[:, None]
+
+    def read_future(self, x, tokens):
+        return self.norm(x)
+
+
+class TinyAction(ActionMember):
+    """The action member: [extra tokens (single-stream baseline), H action tokens]."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.inp = nn.Linear(cfg.action_dim, cfg.width)
+        self.time = nn.Linear(cfg.width, cfg.width)
+        self.cond = nn.Linear(cfg.cond_dim, cfg.width)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.width)
+        self.head = nn.Linear(cfg.width, cfg.action_dim)
+
+    def embed(self, ctx, noisy, tau, extra=None, extra_valid=None):
+        """noisy [B, H, A], tau [B], extra [B, Te, D] + extra_valid [B, Te] -> tokens."""
+        B = noisy.shape[0]
+        actions = self.inp(noisy) + self.time(time_features(tau, self.cfg.width))[:, None]
+        parts, valid = [actions], [torch.ones(B, noisy.shape[1], dtype=torch.bool)]
         if extra is not None:
-            parts.append(extra)
-            valid.append(extra_valid if extra_valid is not None else torch.ones(B, extra.shape[1], dtype=torch.bool))
-        if noisy is not None:
-            parts.append(self.inp(noisy) + self.time(time_features(tau, self.cfg.width))[:, None])
-            valid.append(torch.ones(B, noisy.shape[1], dtype=torch.bool))
-        x = torch.cat(parts, dim=1) + self.cond(h)[:, None]
+            parts.insert(0, extra)
+            valid.insert(0, extra_valid if extra_valid is not None else torch.ones(B, extra.shape[1], dtype=torch.bool))
+        x = torch.cat(parts, dim=1) + self.cond(ctx)[:, None]
         return MemberTokens(x, torch.cat(valid, dim=1).to(x.device), torch.zeros(x.shape[1], dtype=torch.long))
 
     def readout(self, x, tokens):
-        return self.norm(x[:, -self.cfg.horizon:])
-
-
-class ActionMember(TinyMember):
-    def __init__(self, cfg: TinyConfig):
-        super().__init__(cfg, cfg.action_dim)
-        self.head = nn.Linear(cfg.width, cfg.action_dim)
-
-    def readout(self, x, tokens):
-        return self.head(super().readout(x, tokens))
+        return self.head(self.norm(x[:, -self.cfg.horizon:]))
 
 
 class TinyExpert(ActionExpert):
@@ -109,7 +118,7 @@ class TinyExpert(ActionExpert):
 
     def __init__(self, config: TinyConfig):
         super().__init__(config)
-        self.action = ActionMember(config)
+        self.action = TinyAction(config)
         self.state = nn.Linear(config.state_dim, config.cond_dim)
 
     @property
@@ -125,7 +134,7 @@ class TinyExpert(ActionExpert):
         return [self.action]
 
     def mirror(self, dim: int) -> PhysicalMember:
-        return TinyMember(self.config, dim)
+        return TinyStream(self.config, dim)
 
     def sample_time(self, batch_size, generator=None, device=None):
         return torch.rand(batch_size, generator=generator, device=device)

@@ -14,22 +14,33 @@ The bare expert is the mixture of its own members (pi0: [VLM prefix, action suff
 GR00T N1.5: [action]).  MoSS appends one mirrored member per physical stream
 (``ActionExpert.mirror``); with no stream appended the computation is the bare expert's.
 
+Members: the action member is an ``ActionMember`` (it accepts the single-stream
+baseline's ``extra`` tokens), a mirrored stream a ``PhysicalMember`` (its ``embed`` is a
+template: the expert writes only ``embed_future``, ``condition`` and ``read_future``).
+Sampling is one Euler loop for every expert (``FlowConvention.integrate``).
+
 To write your own expert: subclass ``ActionExpert``, give it ``configs`` (at least
 "small"), implement ``observe``, ``members``, ``mirror`` and ``sample_time``, and register
-the class under ``[project.entry-points."moss.experts"]``.  docs/plugins.md has a complete
-example that the tests run.
+the class under ``[project.entry-points."moss.experts"]``.  docs/plugins.md ("An action
+expert") has a complete example that the tests run.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from moss_core.attention import MemberQKV
 from moss_core.flow import FlowConvention
+from moss_core.mixture import LayerKV, MemberTokens, MixtureBlock, MixtureResult, run_mixture
+
+__all__ = [  # MemberTokens, MixtureBlock and LayerKV are the engine's (moss_core.mixture), re-exported here
+    "ActionExpert", "ActionMember", "ExpertConfig", "LayerKV", "Member", "MemberTokens", "MixtureBlock",
+    "MixtureResult", "Observation", "PhysicalMember", "apply_overrides", "config_overrides",
+]
 
 
 @dataclass
@@ -52,49 +63,20 @@ class Observation:
         return self.features.shape[0]
 
 
-@dataclass
-class MemberTokens:
-    """A member's tokens for one pass.
-
-    x:     [B, T, D] token embeddings (None for a member served from the K/V cache)
-    valid: [B, T] bool (False: padding, or an absent sensor's stream)
-    ar:    [T] int block-causal flags (see moss_core.attention); zeros = bidirectional
-    cond:  per-member conditioning passed to every block (AdaLN time embedding,
-           cross-attention memory, ...)
-    """
-
-    x: Tensor | None
-    valid: Tensor
-    ar: Tensor
-    cond: Any = None
-
-
-class MixtureBlock(nn.Module):
-    """One layer of one member.  ``joint`` blocks implement qkv/finish, local ones forward."""
-
-    joint: bool = True
-
-    def qkv(self, x: Tensor, cond: Any, positions: Tensor) -> tuple[MemberQKV, Any]:
-        """x [B, T, D], positions [B, T] -> (q, k, v) and a carry handed to finish()."""
-        raise NotImplementedError
-
-    def finish(self, x: Tensor, attn: Tensor, carry: Any, cond: Any) -> Tensor:
-        """x [B, T, D] (block input), attn [B, T, N*H] -> block output [B, T, D]."""
-        raise NotImplementedError
-
-    def forward(self, x: Tensor, cond: Any) -> Tensor:  # local blocks
-        raise NotImplementedError
-
-
 class Member(nn.Module):
-    """One member of the mixture: a prefix, the action stream, or a physical stream."""
+    """One member of the mixture: a prefix, the action stream, or a physical stream.
+
+    blocks: one ``MixtureBlock`` per layer (the same depth and block kinds as every other
+    member)."""
 
     blocks: nn.ModuleList
     #: tokens independent of noise and flow time (pi0's VLM prefix): its per-layer K/V are
     #: computed once per observation and reused across denoising steps.
     static: bool = False
 
-    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None, **extra: Tensor) -> MemberTokens:
+    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None) -> MemberTokens:
+        """ctx from ``ActionExpert.observe`` -> this member's tokens (a prefix member gets
+        noisy = tau = None)."""
         raise NotImplementedError
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
@@ -102,11 +84,98 @@ class Member(nn.Module):
         raise NotImplementedError
 
 
+class ActionMember(Member):
+    """The action stream V_psi.  Besides the noisy chunk it must accept ``extra`` tokens: the
+    single-stream baseline (``variant = "single_stream"``, TA-VLA style) encodes every
+    modality's past window into tokens that join the action member's own sequence."""
+
+    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None,
+              extra_valid: Tensor | None = None) -> MemberTokens:
+        """noisy actions A^tau [B, H, A], tau [B] -> this member's tokens.
+
+        extra       [B, Te, D] or None: tokens placed inside the member's sequence (where is
+                    the expert's choice: GR00T puts them before the action tokens, pi0 in the
+                    state token's block); they must see and be seen by the action tokens.
+        extra_valid [B, Te] bool or None (= all valid): False masks an extra token out of the
+                    attention (a padded step or a dead sensor).
+        """
+        raise NotImplementedError
+
+
 class PhysicalMember(Member):
-    """A stream that mirrors the action member.  embed(ctx, noisy_future [B, H, d] (already
-    projected to width by the member), tau [B], past=[B, Tp, D] tokens) -> past tokens (no
-    noise) followed by H noisy future tokens; readout returns the future tokens' final
-    hidden [B, H, D] for the modality's prediction head."""
+    """A stream V_phi that mirrors the action member, for a signal of ``dim`` channels.
+
+    The template ``embed`` owns what every expert shares: validation, the token order (past
+    window first, then the noisy future window), validity and the readout length.  An expert
+    implements only what differs:
+
+        embed_future(ctx, noisy, tau) -> [B, H, D]   the noisy future m^tau_{t+1:t+H} as tokens
+        condition(ctx, tau, batch_size, num_future)  the member's per-block conditioning
+                                                      (tau is None on a past-only pass)
+        read_future(x, tokens) -> [B, H, D]          final hidden of the future tokens -> what
+                                                      the modality's prediction head reads
+
+    Masking a sensor that is absent or failed is the model's job (``PhysicalStream.embed``
+    ands the validity of the tokens returned here).
+    """
+
+    dim: int  # d, channels of the signal
+    horizon: int  # longest future window H the member embeds
+    width: int  # D, token width (= the action member's)
+
+    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None, past: Tensor | None = None) -> MemberTokens:
+        """noisy future m^tau [B, H, d] or None, tau [B] (needed with a future), past tokens
+        [B, Tp, D] or None (already encoded, no noise) -> tokens [B, Tp + H, D].
+
+        noisy=None (the no-future-prediction ablation) gives the past tokens alone."""
+        name = type(self).__name__
+        if noisy is None and past is None:
+            raise ValueError(f"{name} needs past tokens [B, Tp, D], a noisy future window [B, H, d], or both")
+        if past is not None and (past.dim() != 3 or past.shape[-1] != self.width):
+            raise ValueError(f"{name} past tokens must be [B, Tp, D={self.width}], got {list(past.shape)}")
+        parts: list[Tensor] = [] if past is None else [past]
+        num_future = 0
+        if noisy is not None:
+            if tau is None:
+                raise ValueError(f"{name}: a noisy future window needs its flow time tau [B]")
+            if noisy.dim() != 3 or noisy.shape[-1] != self.dim:
+                raise ValueError(f"{name} built for {self.dim} channels got a future window of shape {list(noisy.shape)}")
+            num_future = noisy.shape[1]
+            if num_future > self.horizon:
+                raise ValueError(f"{name}: future window of {num_future} steps exceeds the stream's horizon {self.horizon}")
+            if past is not None and past.shape[0] != noisy.shape[0]:
+                raise ValueError(f"{name}: past tokens have batch {past.shape[0]}, the future window {noisy.shape[0]}")
+            parts.append(self.embed_future(ctx, noisy, tau))
+        batch_size = parts[0].shape[0]
+        dtype = parts[-1].dtype
+        x = torch.cat([p.to(dtype) for p in parts], dim=1)
+        T = x.shape[1]
+        return MemberTokens(
+            x=x,
+            valid=torch.ones(batch_size, T, dtype=torch.bool, device=x.device),
+            ar=torch.zeros(T, dtype=torch.long, device=x.device),
+            cond=self.condition(ctx, tau, batch_size, num_future),
+            readout_len=num_future,
+        )
+
+    def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """Final hidden [B, Tp + H, D] -> the future tokens' output [B, H, D]."""
+        if tokens.readout_len == 0:
+            raise ValueError(f"this {type(self).__name__} pass had no future tokens to read out (embedded with noisy=None)")
+        return self.read_future(x[:, -tokens.readout_len:], tokens)
+
+    # -- what each expert implements ------------------------------------------------------------
+    def embed_future(self, ctx: Any, noisy: Tensor, tau: Tensor) -> Tensor:
+        """noisy future [B, H, d], tau [B] -> future tokens [B, H, D]."""
+        raise NotImplementedError
+
+    def condition(self, ctx: Any, tau: Tensor | None, batch_size: int, num_future: int) -> Any:
+        """The ``MemberTokens.cond`` every block of this member receives (None if unused)."""
+        return None
+
+    def read_future(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """Final hidden of the future tokens [B, H, D] -> [B, H, D] for the prediction head."""
+        raise NotImplementedError
 
 
 @dataclass(frozen=True)
@@ -173,32 +242,47 @@ class ActionExpert(nn.Module):
         The config is read from the checkpoint (config file, else tensor shapes)."""
         raise NotImplementedError(f"expert '{cls.name}' has no checkpoint loader")
 
+    def action_velocity(self, ctx: Any, noisy_actions: Tensor, tau: Tensor,
+                        cache: list[LayerKV | None] | None = None) -> tuple[Tensor, MixtureResult]:
+        """The bare expert's velocity field on an observed context: noisy actions [B, H, A],
+        tau [B] -> (velocity [B, H, A], the mixture result with its K/V cache)."""
+        members = self.members()
+        i = self.action_index
+        tokens = [m.embed(ctx, noisy_actions, tau) if j == i else m.embed(ctx, None, None) for j, m in enumerate(members)]
+        result = run_mixture(members, tokens, cache=cache)
+        return members[i].readout(result.hidden[i], tokens[i]), result
+
     def velocity(self, obs: Observation, noisy_actions: Tensor, tau: Tensor) -> Tensor:
         """The bare expert: noisy actions [B, H, A], tau [B] -> velocity [B, H, A]."""
-        from moss_core.mixture import run_mixture
+        return self.action_velocity(self.observe(obs), noisy_actions, tau)[0]
 
+    @torch.no_grad()
+    def sample(self, obs: Observation, noise: Tensor | None = None, num_steps: int | None = None,
+               generator: torch.Generator | None = None) -> Tensor:
+        """The bare expert's sampler: ``num_inference_steps`` Euler steps from noise [B, H, A]
+        (drawn from ``generator`` when None) to actions [B, H, A], in the expert's own time
+        convention (``FlowConvention.integrate``); static members' K/V are computed on the
+        first step and reused."""
+        cfg = self.config
+        if noise is None:
+            noise = torch.randn(obs.batch_size, cfg.horizon, cfg.action_dim, generator=generator,
+                                device=obs.features.device, dtype=torch.float32)
         ctx = self.observe(obs)
-        members = self.members()
-        tokens = [
-            m.embed(ctx, noisy_actions if i == self.action_index else None, tau)
-            for i, m in enumerate(members)
-        ]
-        result = run_mixture(members, tokens)
-        i = self.action_index
-        return members[i].readout(result.hidden[i], tokens[i])
+        cache: list[LayerKV | None] | None = None
 
+        def velocity(tau_k: float, x: dict[str, Tensor]) -> dict[str, Tensor]:
+            nonlocal cache
+            a = x["action"]
+            tau = torch.full((a.shape[0],), tau_k, dtype=a.dtype, device=a.device)
+            v, result = self.action_velocity(ctx, a, tau, cache)
+            cache = result.cache
+            return {"action": v}
 
-@dataclass
-class LayerKV:
-    """Cached keys/values of one static member, per layer ([B, S, K, H] each)."""
-
-    k: list[Tensor] = field(default_factory=list)
-    v: list[Tensor] = field(default_factory=list)
+        return self.flow.integrate(velocity, {"action": noise}, num_steps or cfg.num_inference_steps)["action"]
 
 
 def apply_overrides(config: Any, overrides: dict[str, Any], what: str) -> Any:
     """dataclasses.replace with validation; a dict for a dataclass-valued field recurses."""
-    import dataclasses
 
     if not overrides:
         return config
@@ -219,7 +303,6 @@ def apply_overrides(config: Any, overrides: dict[str, Any], what: str) -> Any:
 
 def config_overrides(config: Any, base: Any) -> dict[str, Any]:
     """The JSON-able fields where ``config`` differs from ``base`` (inverse of apply_overrides)."""
-    import dataclasses
 
     out: dict[str, Any] = {}
     for f in dataclasses.fields(config):

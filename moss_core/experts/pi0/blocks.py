@@ -18,7 +18,6 @@ No projection has a bias (Gemma's attention_bias = False).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -27,47 +26,10 @@ from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV
 from moss_core.experts.base import MixtureBlock
+from moss_core.experts.pi0.config import GemmaConfig
 
 RMS_EPS = 1e-6  # Gemma's rms_norm_eps (openpi RMSNorm, HF GemmaConfig)
 ROPE_MAX_WAVELENGTH = 10_000.0  # Gemma's rope_theta
-
-
-@dataclass(frozen=True)
-class GemmaConfig:
-    """Dimensions of one Gemma member (openpi ``gemma.Config``)."""
-
-    width: int  # D
-    depth: int  # number of layers
-    mlp_dim: int  # F
-    num_heads: int  # N
-    num_kv_heads: int  # K
-    head_dim: int  # H
-
-    def __post_init__(self) -> None:
-        for name in ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ValueError(f"GemmaConfig.{name} must be a positive int, got {value!r}")
-        if self.num_heads % self.num_kv_heads:
-            raise ValueError(
-                f"GemmaConfig.num_heads ({self.num_heads}) must be a multiple of num_kv_heads ({self.num_kv_heads})"
-            )
-        if self.head_dim % 2:
-            raise ValueError(f"GemmaConfig.head_dim must be even for RoPE, got {self.head_dim}")
-
-    def num_params(self) -> int:
-        """Parameters of depth blocks + the final norm (no embedding table, no LM head)."""
-        D, F_, N, K, H = self.width, self.mlp_dim, self.num_heads, self.num_kv_heads, self.head_dim
-        per_layer = D * N * H + 2 * D * K * H + N * H * D + 3 * D * F_ + 2 * D
-        return self.depth * per_layer + D
-
-
-#: PaliGemma's language model (openpi "gemma_2b")
-GEMMA_2B = GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256)
-#: pi0's action expert (openpi "gemma_300m", 311M parameters)
-GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256)
-#: openpi's names for the variants, as LeRobot's config.json writes them
-VARIANTS = {"gemma_2b": GEMMA_2B, "gemma_300m": GEMMA_300M}
 
 
 class RMSNorm(nn.Module):
@@ -145,7 +107,7 @@ class GemmaBlock(MixtureBlock):
         self.post_attention_layernorm = RMSNorm(cfg.width)
         self.mlp = GemmaMLP(cfg)
 
-    def qkv(self, x: Tensor, cond: Any, positions: Tensor) -> tuple[MemberQKV, Any]:
+    def qkv(self, x: Tensor, cond: Any, positions: Tensor) -> MemberQKV:
         """x [B, T, D], positions [B, T] -> q [B, T, N, H], k/v [B, T, K, H] (RoPE on q, k).
 
         The 1/sqrt(H) attention scale is applied by the joint attention (as openpi scales q).
@@ -156,9 +118,9 @@ class GemmaBlock(MixtureBlock):
         q = attn.q_proj(y).view(B, T, attn.num_heads, attn.head_dim)
         k = attn.k_proj(y).view(B, T, attn.num_kv_heads, attn.head_dim)
         v = attn.v_proj(y).view(B, T, attn.num_kv_heads, attn.head_dim)
-        return MemberQKV(apply_rope(q, positions), apply_rope(k, positions), v), None
+        return MemberQKV(apply_rope(q, positions), apply_rope(k, positions), v)
 
-    def finish(self, x: Tensor, attn: Tensor, carry: Any, cond: Any) -> Tensor:
+    def finish(self, x: Tensor, attn: Tensor, cond: Any) -> Tensor:
         """x [B, T, D] block input, attn [B, T, N*H] -> [B, T, D]: o_proj + residual, MLP + residual."""
         x = x + self.self_attn.o_proj(attn.to(self.self_attn.o_proj.weight.dtype))
         return x + self.mlp(self.post_attention_layernorm(x))

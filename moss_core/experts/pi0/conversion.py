@@ -35,6 +35,7 @@ import json
 import os
 import re
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,8 +44,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from moss_core.experts.gemma import VARIANTS, GemmaConfig
-from moss_core.experts.pi0 import PI0, PI0Config
+from moss_core.experts.pi0.config import VARIANTS, GemmaConfig, PI0Config
 
 ROOT = "model.paligemma_with_expert."
 EXPERT = ROOT + "gemma_expert.model."
@@ -209,7 +209,7 @@ def _gemma_from_shapes(t: _Tensors, base: str, head_dim: int | None, what: str) 
 def infer_config(t: _Tensors, layout: str, *, head_dim: int | None = None, **overrides: Any) -> tuple[PI0Config, str]:
     """PI0Config from config.json where present, else from tensor shapes.
 
-    Gemma dimensions: config.json ``moss_gemma`` (written by ``save_pi0``), else its
+    Gemma dimensions: config.json ``moss_gemma`` (written by ``save_pi0``, ``PI0.save_checkpoint``), else its
     ``paligemma_variant`` / ``action_expert_variant`` (gemma_2b, gemma_300m), else shapes:
     depth = 1 + largest layer index, width from q_proj columns, mlp from gate_proj rows,
     heads = q_proj rows / head_dim, kv heads = k_proj rows / head_dim with head_dim 256
@@ -254,40 +254,36 @@ def infer_config(t: _Tensors, layout: str, *, head_dim: int | None = None, **ove
 
 # -- load / save --------------------------------------------------------------------------
 
-def load_pi0(path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
-             head_dim: int | None = None, **overrides: Any) -> tuple[PI0, LoadReport]:
-    """Build a PI0 from a LeRobot pi0 checkpoint -> (expert, report).
+def read_pi0(path: str | os.PathLike, parameter_shapes: Callable[[PI0Config], dict[str, tuple[int, ...]]], *,
+             head_dim: int | None = None, **overrides: Any) -> tuple[PI0Config, dict[str, torch.Tensor], LoadReport]:
+    """Read a LeRobot pi0 checkpoint -> (config, {moss parameter name: tensor}, report).
 
-    Raises CheckpointError listing every missing tensor, or naming a tensor whose shape
-    disagrees with the config (both shapes).  ``overrides`` are PI0Config fields
-    (horizon=, num_inference_steps=, ...).
+    parameter_shapes: config -> every parameter name of the expert and its shape
+    (``PI0.parameter_shapes``).  Raises CheckpointError listing every missing tensor, or
+    naming a tensor whose shape disagrees with the config (both shapes).  ``overrides`` are
+    PI0Config fields (horizon=, num_inference_steps=, ...).
     """
     t = _Tensors(path)
     layout = detect_layout(t.shard)
     config, source = infer_config(t, layout, head_dim=head_dim, **overrides)
-    with torch.device("meta"):
-        expert = PI0(config)
-    names = {name: checkpoint_key(name, layout) for name, _ in expert.named_parameters()}
+    shapes = parameter_shapes(config)
+    names = {name: checkpoint_key(name, layout) for name in shapes}
     missing = [key for key in names.values() if key not in t.shard]
     if missing:
         shown = "\n  ".join(missing[:20]) + (f"\n  ... and {len(missing) - 20} more" if len(missing) > 20 else "")
         raise CheckpointError(f"pi0 checkpoint {path} is missing {len(missing)} tensor(s):\n  {shown}")
-    params = dict(expert.named_parameters())
     for name, key in names.items():
-        if t.shape(key) != tuple(params[name].shape):
+        if t.shape(key) != shapes[name]:
             raise CheckpointError(
-                f"pi0 tensor {key} has shape {list(t.shape(key))}, the config needs {list(params[name].shape)} "
+                f"pi0 tensor {key} has shape {list(t.shape(key))}, the config needs {list(shapes[name])} "
                 f"(for {name})")
-    expert = expert.to_empty(device=device).to(dtype)
-    with torch.no_grad():
-        for name, param in expert.named_parameters():
-            param.copy_(t.get(names[name]))
+    tensors = {name: t.get(key) for name, key in names.items()}
     used = set(names.values())
     unused: dict[str, list[str]] = defaultdict(list)
     for key in sorted(t.shard):
         if key not in used:
             unused[_unused_group(key)].append(key)
-    return expert, LoadReport(str(path), layout, source, len(used), dict(unused))
+    return config, tensors, LoadReport(str(path), layout, source, len(used), dict(unused))
 
 
 def _config_json(config: PI0Config) -> dict[str, Any]:
@@ -320,9 +316,9 @@ def _write_atomic(write, target: Path) -> None:
     os.replace(tmp, target)
 
 
-def save_pi0(expert: PI0, folder: str | os.PathLike, *, layout: str = DEFAULT_LAYOUT,
-             max_shard_bytes: int | None = None) -> Path:
-    """Write the expert's tensors in the LeRobot layout (+ config.json) into ``folder``.
+def save_pi0(parameters: dict[str, torch.Tensor], config: PI0Config, folder: str | os.PathLike, *,
+             layout: str = DEFAULT_LAYOUT, max_shard_bytes: int | None = None) -> Path:
+    """Write an expert's parameters ({moss name: tensor}) in the LeRobot layout (+ config.json).
 
     One ``model.safetensors``, or with ``max_shard_bytes`` shards
     ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``.  Files are
@@ -331,7 +327,7 @@ def save_pi0(expert: PI0, folder: str | os.PathLike, *, layout: str = DEFAULT_LA
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in expert.named_parameters()}
+    tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in parameters.items()}
     shards: list[dict[str, torch.Tensor]] = [{}]
     size = 0
     for key in sorted(tensors):
@@ -357,5 +353,5 @@ def save_pi0(expert: PI0, folder: str | os.PathLike, *, layout: str = DEFAULT_LA
         stale = folder / SINGLE_NAME
     if stale.exists():  # a folder holds one form, never both
         stale.unlink()
-    _write_atomic(lambda p: p.write_text(json.dumps(_config_json(expert.config), indent=2)), folder / "config.json")
+    _write_atomic(lambda p: p.write_text(json.dumps(_config_json(config), indent=2)), folder / "config.json")
     return folder

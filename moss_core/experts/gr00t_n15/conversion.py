@@ -13,9 +13,11 @@ tensor shapes (layers, widths, embodiments, ...).  Head counts are not visible i
 without a config they follow from ``head_dim`` (GR00T N1.5: 48 in the DiT, 64 in
 vl_self_attention).
 
-    config, state_dict, report = load_gr00t_n15("GR00T-N1.5-3B/")
-    expert, report = gr00t_from_checkpoint("GR00T-N1.5-3B/")
-    save_gr00t_n15(expert, "out/", max_shard_bytes=2**30)     # same layout, reloadable
+    config, state_dict, report = GR00T_N15.read_checkpoint("GR00T-N1.5-3B/")
+    expert, report = GR00T_N15.from_checkpoint("GR00T-N1.5-3B/")
+    expert.save_checkpoint("out/", max_shard_bytes=2**30)     # same layout, reloadable
+
+This module works on configs and state dicts only (``modeling`` builds the expert).
 """
 
 from __future__ import annotations
@@ -26,16 +28,16 @@ import os
 import re
 import tempfile
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
-from torch import Tensor
+from torch import Tensor, nn
 
-from moss_core.experts.gr00t_n15 import GR00T_N15, GR00TConfig
+from moss_core.experts.gr00t_n15.config import GR00TConfig
 
 HEAD = "action_head."
 INDEX = "model.safetensors.index.json"
@@ -165,7 +167,7 @@ def config_from_action_head_cfg(cfg: dict, base: GR00TConfig) -> GR00TConfig:
 
 
 def config_to_action_head_cfg(c: GR00TConfig) -> dict:
-    """GR00TConfig -> Isaac-GR00T's action_head_cfg dict (what save_gr00t_n15 writes)."""
+    """GR00TConfig -> Isaac-GR00T's action_head_cfg dict (what save_action_head writes)."""
     out: dict[str, Any] = {k: getattr(c, v) for k, v in CONFIG_FIELDS.items()}
     out.update(
         input_embedding_dim=c.width,
@@ -186,7 +188,7 @@ def infer_config(
 
     Needs head_dim / vl_head_dim to split widths into heads (not visible in shapes);
     horizon, steps and noise parameters come from ``base`` (default: the released head)."""
-    base = base or GR00T_N15.configs["full"]
+    base = base or GR00TConfig()  # the released head
 
     def shape(key: str) -> tuple[int, ...]:
         if key not in shapes:
@@ -226,15 +228,9 @@ def infer_config(
     return dataclasses.replace(base, **values)
 
 
-def expected_shapes(config: GR00TConfig) -> dict[str, tuple[int, ...]]:
-    """Every state-dict key of GR00T_N15(config) and its shape (built on the meta device)."""
-    with torch.device("meta"):
-        model = GR00T_N15(config)
-    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
-
-
-def load_gr00t_n15(
+def read_action_head(
     path: str | os.PathLike,
+    state_shapes: Callable[[GR00TConfig], dict[str, tuple[int, ...]]],
     config: GR00TConfig | None = None,
     head_dim: int = 48,
     vl_head_dim: int = 64,
@@ -243,6 +239,8 @@ def load_gr00t_n15(
     """Read a GR00T N1.5 checkpoint's action head.
 
     path:      .safetensors file, *.index.json, or a folder with either
+    state_shapes: config -> every state-dict key the expert has and its shape
+                  (``GR00T_N15.state_shapes``)
     config:    use this config instead of config.json / shape inference
     head_dim, vl_head_dim: head widths used when heads must be inferred from shapes
     overrides: GR00TConfig fields to set on top (e.g. horizon=16, dropout=0.0)
@@ -295,7 +293,7 @@ def load_gr00t_n15(
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
 
-    expected = expected_shapes(cfg)
+    expected = state_shapes(cfg)
     missing = sorted(set(expected) - set(shapes))
     if missing:
         raise CheckpointError(
@@ -325,7 +323,7 @@ def load_gr00t_n15(
     return cfg, state, report
 
 
-def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
+def load_into(expert: nn.Module, state_dict: dict[str, Tensor]) -> None:
     """Copy a loaded state dict into an expert (strict: same keys and shapes)."""
     own = expert.state_dict()
     for k, v in state_dict.items():
@@ -336,19 +334,6 @@ def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
         raise CheckpointError(
             f"state dict does not fit the expert: missing {result.missing_keys}, unexpected {result.unexpected_keys}"
         )
-
-
-def gr00t_from_checkpoint(
-    path: str | os.PathLike, dtype: torch.dtype | None = None, **kwargs: Any
-) -> tuple[GR00T_N15, LoadReport]:
-    """Build a GR00T_N15 from a checkpoint (in the checkpoint's dtype unless ``dtype``)."""
-    cfg, state, report = load_gr00t_n15(path, **kwargs)
-    with torch.device("meta"):
-        expert = GR00T_N15(cfg)
-    expert = expert.to_empty(device="cpu")
-    expert = expert.to(dtype or next(iter(state.values())).dtype)
-    load_into(expert, state)
-    return expert, report
 
 
 # -- writing ------------------------------------------------------------------------------------
@@ -364,8 +349,9 @@ def _atomic(path: Path, write) -> None:
         raise
 
 
-def save_gr00t_n15(
-    expert: GR00T_N15,
+def save_action_head(
+    state_dict: dict[str, Tensor],
+    config: GR00TConfig,
     folder: str | os.PathLike,
     max_shard_bytes: int | None = None,
     prefix: str = HEAD,
@@ -376,7 +362,7 @@ def save_gr00t_n15(
     is written atomically.  Returns the written paths."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in expert.state_dict().items()}
+    tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
     shards: list[dict[str, Tensor]] = [{}]
     size = 0
     for k, v in tensors.items():
@@ -403,8 +389,8 @@ def save_gr00t_n15(
         index = {"metadata": {"total_size": total}, "weight_map": weight_map}
         _atomic(folder / INDEX, lambda t: Path(t).write_text(json.dumps(index, indent=2)))
         written.append(folder / INDEX)
-    config = {"model_type": "gr00t_n1_5", "action_horizon": expert.config.horizon, "action_dim": expert.config.action_dim,
-              "action_head_cfg": config_to_action_head_cfg(expert.config)}
-    _atomic(folder / "config.json", lambda t: Path(t).write_text(json.dumps(config, indent=2)))
+    released = {"model_type": "gr00t_n1_5", "action_horizon": config.horizon, "action_dim": config.action_dim,
+                "action_head_cfg": config_to_action_head_cfg(config)}
+    _atomic(folder / "config.json", lambda t: Path(t).write_text(json.dumps(released, indent=2)))
     written.append(folder / "config.json")
     return written

@@ -42,14 +42,12 @@ class DiTCond:
     memory:        [B, S, Dc] processed vision-language tokens vl_embs (cross-attention keys)
     memory_mask:   [B, S] bool, True = real token; None = attend to every token
     embodiment_id: [B] long (category-specific decoders)
-    readout_len:   how many trailing tokens readout() returns (H)
     """
 
     temb: Tensor
     memory: Tensor
     memory_mask: Tensor | None
     embodiment_id: Tensor | None = None
-    readout_len: int = 0
 
 
 def key_bias(mask: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -256,17 +254,17 @@ class DiTSelfBlock(_DiTBlock):
     def __init__(self, dim: int, heads: int, head_dim: int, dropout: float = 0.0):
         super().__init__(dim, heads, head_dim, None, dropout)
 
-    def qkv(self, x: Tensor, cond: DiTCond, positions: Tensor) -> tuple[MemberQKV, None]:
+    def qkv(self, x: Tensor, cond: DiTCond, positions: Tensor) -> MemberQKV:
         """x [B, T, D] -> q, k, v [B, T, N, H] of AdaLN(x); no RoPE (positions unused)."""
         h = self.norm1(x, cond.temb)
-        return self.attn1.project(h, h), None
+        return self.attn1.project(h, h)
 
-    def finish(self, x: Tensor, attn: Tensor, carry: None, cond: DiTCond) -> Tensor:
+    def finish(self, x: Tensor, attn: Tensor, cond: DiTCond) -> Tensor:
         return self._finish(x, attn)
 
     def forward(self, x: Tensor, cond: DiTCond) -> Tensor:
         """The block alone (a single-stream pass): x [B, T, D] -> [B, T, D]"""
-        p, _ = self.qkv(x, cond, None)
+        p = self.qkv(x, cond, None)
         q, k, v = (t.transpose(1, 2) for t in (p.q, p.k, p.v))
         return self._finish(x, F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
 

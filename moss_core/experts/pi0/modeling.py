@@ -45,8 +45,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, Observation, PhysicalMember
-from moss_core.experts.gemma import GEMMA_2B, GEMMA_300M, GemmaConfig, RMSNorm, gemma_blocks
+from moss_core.experts.base import ActionExpert, ActionMember, Member, MemberTokens, Observation, PhysicalMember
+from moss_core.experts.pi0 import conversion
+from moss_core.experts.pi0.blocks import RMSNorm, gemma_blocks
+from moss_core.experts.pi0.config import FULL, SMALL, GemmaConfig, PI0Config
 from moss_core.flow import NOISE_AT_ONE, sample_beta
 
 
@@ -60,45 +62,6 @@ def posemb_sincos(t: Tensor, dim: int, min_period: float, max_period: float) -> 
     period = min_period * (max_period / min_period) ** fraction
     angle = t.to(torch.float64)[:, None] * (2 * math.pi / period)[None, :]  # [B, dim/2]
     return torch.cat([angle.sin(), angle.cos()], dim=-1).to(t.dtype)
-
-
-@dataclass(frozen=True)
-class PI0Config(ExpertConfig):
-    """pi0 sizes.  ``prefix`` is the VLM language model (its width is cond_dim, the width of
-    h_t), ``expert`` the action expert; both must agree on depth, heads, kv heads, head_dim."""
-
-    horizon: int = 50
-    action_dim: int = 32
-    state_dim: int = 32
-    cond_dim: int = 2048
-    num_inference_steps: int = 10
-    prefix: GemmaConfig = GEMMA_2B
-    expert: GemmaConfig = GEMMA_300M
-    min_period: float = 4e-3  # posemb_sincos period range for the flow time
-    max_period: float = 4.0
-    time_beta: tuple[float, float] = (1.5, 1.0)  # t ~ Beta(a, b) * time_scale + time_offset
-    time_scale: float = 0.999
-    time_offset: float = 0.001
-
-    def __post_init__(self) -> None:
-        if self.cond_dim != self.prefix.width:
-            raise ValueError(f"pi0 cond_dim ({self.cond_dim}) must equal the prefix (VLM) width ({self.prefix.width})")
-        for name in ("depth", "num_heads", "num_kv_heads", "head_dim"):
-            a, b = getattr(self.prefix, name), getattr(self.expert, name)
-            if a != b:
-                raise ValueError(f"pi0 prefix and expert must share {name} for joint attention: prefix {a}, expert {b}")
-
-
-SMALL = PI0Config(
-    horizon=16,
-    action_dim=32,
-    state_dim=32,
-    cond_dim=64,
-    num_inference_steps=10,
-    prefix=GemmaConfig(width=64, depth=4, mlp_dim=256, num_heads=2, num_kv_heads=1, head_dim=16),
-    expert=GemmaConfig(width=48, depth=4, mlp_dim=192, num_heads=2, num_kv_heads=1, head_dim=16),
-)
-FULL = PI0Config()
 
 
 @dataclass
@@ -131,7 +94,7 @@ class PI0Prefix(Member):
         self.blocks = gemma_blocks(cfg)
         self.norm = RMSNorm(cfg.width)
 
-    def embed(self, ctx: PI0Context, noisy: Tensor | None = None, tau: Tensor | None = None, **extra: Tensor) -> MemberTokens:
+    def embed(self, ctx: PI0Context, noisy: Tensor | None = None, tau: Tensor | None = None) -> MemberTokens:
         S = ctx.features.shape[1]
         ar = torch.zeros(S, dtype=torch.int64, device=ctx.features.device)
         return MemberTokens(x=ctx.features, valid=ctx.feature_mask.bool(), ar=ar)
@@ -141,7 +104,7 @@ class PI0Prefix(Member):
         return self.norm(x)
 
 
-class PI0Action(Member):
+class PI0Action(ActionMember):
     """pi0's action expert: suffix [state token, (extra tokens), H action tokens] -> velocity."""
 
     def __init__(self, cfg: PI0Config):
@@ -156,8 +119,8 @@ class PI0Action(Member):
         self.action_time_mlp_out = nn.Linear(D, D)
         self.action_out_proj = nn.Linear(D, cfg.action_dim)
 
-    def embed(self, ctx: PI0Context, noisy: Tensor, tau: Tensor, extra: Tensor | None = None,
-              extra_valid: Tensor | None = None, **_: Tensor) -> MemberTokens:
+    def embed(self, ctx: PI0Context, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None,
+              extra_valid: Tensor | None = None) -> MemberTokens:
         """noisy x_t [B, H, A], tau t [B], extra [B, Te, D] or None -> suffix tokens.
 
         ar flags: state [1], extra [0]*Te (they join the state's block: the single-stream
@@ -207,7 +170,7 @@ class PI0Stream(PhysicalMember):
     def __init__(self, cfg: GemmaConfig, dim: int, horizon: int, min_period: float = 4e-3, max_period: float = 4.0):
         super().__init__()
         D = cfg.width
-        self.cfg, self.dim, self.horizon = cfg, dim, horizon
+        self.cfg, self.dim, self.horizon, self.width = cfg, dim, horizon, cfg.width
         self.min_period, self.max_period = min_period, max_period
         self.blocks = gemma_blocks(cfg)
         self.norm = RMSNorm(D)
@@ -215,47 +178,16 @@ class PI0Stream(PhysicalMember):
         self.time_mlp_in = nn.Linear(2 * D, D)
         self.time_mlp_out = nn.Linear(D, D)
 
-    def embed(self, ctx: Any, noisy: Tensor | None, tau: Tensor | None, past: Tensor | None = None,
-              present: Tensor | None = None, **_: Tensor) -> MemberTokens:
-        """noisy_future [B, H, d] or None, tau [B], past [B, Tp, D] or None, present [B] bool
-        or None (False: the sensor is absent for that sample; its tokens are masked out).
+    def embed_future(self, ctx: PI0Context, noisy: Tensor, tau: Tensor) -> Tensor:
+        """m^t [B, H, d], t [B] -> time_mlp_out(swish(time_mlp_in([in_proj(m^t), phi(t)]))) [B, H, D]."""
+        return _time_mixed_tokens(self.in_proj, self.time_mlp_in, self.time_mlp_out,
+                                  noisy.to(self.in_proj.weight.dtype), tau.reshape(noisy.shape[0]),
+                                  self.min_period, self.max_period)
 
-        noisy None (the "no future prediction" ablation) gives the past tokens alone.
-        tokens.cond is the number of future tokens (Gemma blocks ignore cond; readout uses it).
-        """
-        D = self.cfg.width
-        parts = []
-        if past is not None:
-            if past.dim() != 3 or past.shape[-1] != D:
-                raise ValueError(f"pi0 stream past tokens must be [B, Tp, D={D}], got {list(past.shape)}")
-            parts.append(past)
-        if noisy is not None:
-            if tau is None:
-                raise ValueError("a pi0 stream's noisy future window needs its flow time tau [B]")
-            if tuple(noisy.shape[1:]) != (self.horizon, self.dim):
-                raise ValueError(f"pi0 stream future window must be [B, {self.horizon}, {self.dim}], got {list(noisy.shape)}")
-            future = _time_mixed_tokens(self.in_proj, self.time_mlp_in, self.time_mlp_out,
-                                        noisy.to(self.in_proj.weight.dtype), tau.reshape(noisy.shape[0]),
-                                        self.min_period, self.max_period)  # [B, H, D]
-            parts.append(future)
-        if not parts:
-            raise ValueError("a pi0 stream needs past tokens [B, Tp, D], a noisy future window [B, H, d], or both")
-        dtype = self.in_proj.weight.dtype
-        x = torch.cat([p.to(dtype) for p in parts], dim=1)
-        B = x.shape[0]
-        if past is not None and past.shape[0] != B:
-            raise ValueError(f"pi0 stream past tokens have batch {past.shape[0]}, the future window {B}")
-        valid = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
-        if present is not None:
-            valid = valid & present.to(torch.bool).reshape(B, 1)
-        ar = torch.zeros(x.shape[1], dtype=torch.int64, device=x.device)
-        return MemberTokens(x=x, valid=valid, ar=ar, cond=0 if noisy is None else self.horizon)
-
-    def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
-        """Final hidden [B, Tp + H, D] -> the future tokens' hidden after RMSNorm, [B, H, D]."""
-        if not tokens.cond:
-            raise ValueError("this pi0 stream pass had no future tokens to read out (embedded with noisy=None)")
-        return self.norm(x)[:, -tokens.cond :]
+    def read_future(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """The future tokens' final hidden [B, H, D] -> after RMSNorm [B, H, D] (Gemma blocks
+        take no conditioning: ``condition`` stays None)."""
+        return self.norm(x)
 
 
 class PI0(ActionExpert):
@@ -291,11 +223,31 @@ class PI0(ActionExpert):
         return [self.prefix, self.action]
 
     @classmethod
-    def from_checkpoint(cls, path) -> tuple["PI0", Any]:
-        """A LeRobot pi0 checkpoint (file, shard index or folder)."""
-        from moss_core.checkpoints.pi0 import load_pi0
+    def parameter_shapes(cls, config: PI0Config) -> dict[str, tuple[int, ...]]:
+        """Every parameter name of PI0(config) and its shape (built on the meta device)."""
+        with torch.device("meta"):
+            expert = cls(config)
+        return {name: tuple(p.shape) for name, p in expert.named_parameters()}
 
-        return load_pi0(path)
+    @classmethod
+    def from_checkpoint(cls, path, *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
+                        head_dim: int | None = None, **overrides: Any) -> tuple["PI0", conversion.LoadReport]:
+        """Build from a LeRobot pi0 checkpoint (file, shard index or folder) -> (expert, report).
+        ``overrides`` are PI0Config fields (horizon=, num_inference_steps=, ...)."""
+        config, tensors, report = conversion.read_pi0(path, cls.parameter_shapes, head_dim=head_dim, **overrides)
+        with torch.device("meta"):
+            expert = cls(config)
+        expert = expert.to_empty(device=device).to(dtype)
+        with torch.no_grad():
+            for name, param in expert.named_parameters():
+                param.copy_(tensors[name])
+        return expert, report
+
+    def save_checkpoint(self, folder, *, layout: str = conversion.DEFAULT_LAYOUT,
+                        max_shard_bytes: int | None = None):
+        """Write the LeRobot layout (``conversion.save_pi0``) -> the folder."""
+        parameters = dict(self.named_parameters())
+        return conversion.save_pi0(parameters, self.config, folder, layout=layout, max_shard_bytes=max_shard_bytes)
 
     def mirror(self, dim: int) -> PI0Stream:
         cfg = self.config
@@ -307,30 +259,6 @@ class PI0(ActionExpert):
         """t ~ Beta(a, b) * 0.999 + 0.001, [B] float32 (pi0: Beta(1.5, 1))."""
         a, b = self.config.time_beta
         return sample_beta(a, b, batch_size, generator, device) * self.config.time_scale + self.config.time_offset
-
-    @torch.no_grad()
-    def sample_actions(self, obs: Observation, noise: Tensor | None = None, num_steps: int | None = None,
-                       generator: torch.Generator | None = None) -> Tensor:
-        """The bare expert's sampler: Euler from t = 1 (noise [B, H, A]) to t = 0, dt = -1/n;
-        the prefix K/V are computed on the first step and reused.  -> actions [B, H, A]."""
-        from moss_core.mixture import run_mixture
-
-        cfg = self.config
-        n = num_steps or cfg.num_inference_steps
-        B = obs.batch_size
-        w = self.action.action_in_proj.weight
-        if noise is None:
-            noise = torch.randn(B, cfg.horizon, cfg.action_dim, generator=generator, device=w.device, dtype=torch.float32)
-        ctx = self.observe(obs)
-        members = self.members()
-        x, cache = noise, None
-        for t, dt in self.flow.schedule(n):
-            tau = torch.full((B,), t, dtype=torch.float32, device=noise.device)
-            tokens = [self.prefix.embed(ctx), self.action.embed(ctx, x, tau)]
-            result = run_mixture(members, tokens, cache=cache)
-            cache = result.cache
-            x = x + dt * self.action.readout(result.hidden[1], tokens[1]).to(x.dtype)
-        return x
 
     def num_params(self) -> dict[str, int]:
         """Parameter counts: prefix (VLM LM layers + final norm), expert (Gemma action expert

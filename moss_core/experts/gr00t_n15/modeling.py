@@ -17,7 +17,7 @@ with t_disc = floor(tau * 1000).  Training: s ~ Beta(1.5, 1), tau = (0.999 - s) 
 A^tau = tau A + (1 - tau) eps, target A - eps.  Sampling: 4 Euler steps at tau_k = k / 4.
 
 Parameter names equal the released checkpoint's keys with ``action_head.`` removed
-(moss_core.checkpoints.gr00t loads them).  In moss the DiT is the action member of a
+(``conversion`` reads and writes them).  In moss the DiT is the action member of a
 mixture: its even (cross-attention) blocks are local, its odd (self-attention) blocks are
 joint, so mirrored physical streams (``mirror``) attend jointly with the action tokens there.
 
@@ -37,54 +37,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from moss_core.experts.base import ActionExpert, ExpertConfig, Member, MemberTokens, Observation, PhysicalMember
-from moss_core.experts.dit import DiT, DiTCond, SelfAttentionTransformer, TimestepEncoder
+from moss_core.experts.base import ActionExpert, ActionMember, Member, MemberTokens, Observation, PhysicalMember
+from moss_core.experts.gr00t_n15 import conversion
+from moss_core.experts.gr00t_n15.blocks import DiT, DiTCond, SelfAttentionTransformer
+from moss_core.experts.gr00t_n15.config import GR00TConfig
 from moss_core.flow import CLEAN_AT_ONE, flow_loss, sample_beta
-
-
-@dataclass(frozen=True)
-class GR00TConfig(ExpertConfig):
-    """GR00T N1.5 action-head config.  Field names map to the checkpoint's config.json
-    ``action_head_cfg`` (see moss_core.checkpoints.gr00t.CONFIG_FIELDS)."""
-
-    horizon: int = 16  # action_horizon, H
-    action_dim: int = 32  # A, padded (max_action_dim)
-    state_dim: int = 64  # max_state_dim, padded
-    cond_dim: int = 2048  # backbone_embedding_dim = DiT cross_attention_dim
-    num_inference_steps: int = 4
-    hidden_size: int = 1024  # state-encoder hidden, DiT output_dim, action-decoder width
-    num_layers: int = 16  # DiT blocks
-    num_heads: int = 32
-    head_dim: int = 48  # D = num_heads * head_dim = input_embedding_dim
-    vl_layers: int = 4  # vl_self_attention blocks (width cond_dim)
-    vl_heads: int = 32
-    vl_head_dim: int = 64
-    num_embodiments: int = 32  # max_num_embodiments, E
-    num_future_tokens: int = 32  # num_target_vision_tokens
-    max_seq_len: int = 1024  # rows of position_embedding
-    add_pos_embed: bool = True
-    use_vlln: bool = True
-    dropout: float = 0.2  # DiT and vl_self_attention dropout (identity in eval)
-    noise_beta_alpha: float = 1.5
-    noise_beta_beta: float = 1.0
-    noise_s: float = 0.999
-    num_timestep_buckets: int = 1000
-    mask_vl_padding: bool = True
-
-    def __post_init__(self) -> None:
-        if self.vl_heads * self.vl_head_dim != self.cond_dim and self.use_vlln:
-            raise ValueError(
-                f"gr00t_n15: vl_heads {self.vl_heads} x vl_head_dim {self.vl_head_dim} must equal cond_dim {self.cond_dim}"
-            )
-        if self.num_layers < 2:
-            raise ValueError(f"gr00t_n15: num_layers {self.num_layers} < 2 has no self-attention (joint) block")
-        if self.horizon > self.max_seq_len:
-            raise ValueError(f"gr00t_n15: horizon {self.horizon} exceeds max_seq_len {self.max_seq_len}")
-
-    @property
-    def width(self) -> int:
-        """D = input_embedding_dim = DiT inner dim."""
-        return self.num_heads * self.head_dim
 
 
 # -- encoders -----------------------------------------------------------------------------------
@@ -176,32 +133,38 @@ def discretise(tau: Tensor, buckets: int) -> Tensor:
     return (tau * buckets).long()
 
 
-class GR00TActionMember(Member):
-    """The action stream V_psi: a view onto the expert's modules (it owns no parameters of
-    its own, so the expert's state dict keeps the checkpoint layout)."""
+class GR00TActionMember(ActionMember):
+    """The action stream V_psi: the DiT with its state/action encoders, future tokens,
+    position embedding and action decoder.  It owns these modules; the expert registers it
+    as ``action`` and keeps the released checkpoint's key layout (``model.*``,
+    ``state_encoder.*``, ... without the ``action.`` prefix, see ``GR00T_N15``)."""
 
-    def __init__(self, expert: "GR00T_N15"):
+    def __init__(self, config: GR00TConfig):
         super().__init__()
-        self.__dict__["_expert"] = expert  # plain reference: no module cycle, config stays live
-        self.dit = expert.model
-        self.state_encoder = expert.state_encoder
-        self.action_encoder = expert.action_encoder
-        self.action_decoder = expert.action_decoder
-        self.future_tokens = expert.future_tokens
-        self.position_embedding = expert.position_embedding
+        c = self.config = config
+        D = c.width
+        self.model = DiT(c.num_heads, c.head_dim, c.num_layers, c.cond_dim, c.hidden_size, c.dropout)
+        self.state_encoder = CategorySpecificMLP(c.num_embodiments, c.state_dim, c.hidden_size, D)
+        self.action_encoder = MultiEmbodimentActionEncoder(c.action_dim, D, c.num_embodiments)
+        self.action_decoder = CategorySpecificMLP(c.num_embodiments, c.hidden_size, c.hidden_size, c.action_dim)
+        self.future_tokens = nn.Embedding(c.num_future_tokens, D)
+        nn.init.normal_(self.future_tokens.weight, std=0.02)
+        self.position_embedding: nn.Embedding | None = None  # init_position_embedding()
 
-    @property
-    def config(self) -> GR00TConfig:
-        return self.__dict__["_expert"].config
+    def init_position_embedding(self) -> None:
+        """P [max_seq_len, D] (when add_pos_embed).  A separate step so the expert draws it
+        after its vl modules: the seeded initialisation order of the released head."""
+        c = self.config
+        if c.add_pos_embed:
+            self.position_embedding = nn.Embedding(c.max_seq_len, c.width)
+            nn.init.normal_(self.position_embedding.weight, std=0.02)
 
     @property
     def blocks(self) -> nn.ModuleList:  # type: ignore[override]
-        return self.dit.transformer_blocks
+        return self.model.transformer_blocks
 
-    def embed(
-        self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None,
-        extra_valid: Tensor | None = None, **_: Any
-    ) -> MemberTokens:
+    def embed(self, ctx: GR00TContext, noisy: Tensor | None, tau: Tensor | None, extra: Tensor | None = None,
+              extra_valid: Tensor | None = None) -> MemberTokens:
         """noisy actions A^tau [B, H, A], tau [B] -> sa_embs [B, 1 + F (+ Te) + H, D].
 
         extra [B, Te, D]: tokens inserted between the future tokens and the action tokens
@@ -220,29 +183,34 @@ class GR00TActionMember(Member):
         future = self.future_tokens.weight[None].expand(B, -1, -1)
         parts = [ctx.state_features, future] + ([extra] if extra is not None else []) + [a_emb]
         x = torch.cat(parts, dim=1)
-        cond = DiTCond(self.dit.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
+        cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id)
         T = x.shape[1]
         valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
         if extra is not None and extra_valid is not None:
             k = 1 + future.shape[1]
             valid[:, k:k + extra.shape[1]] = extra_valid.bool()
-        return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
+        return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond,
+                            readout_len=H)
 
     def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
         """Final hidden [B, T, D] -> velocity v_psi [B, H, A] of the last H tokens."""
         c: DiTCond = tokens.cond
-        out = self.dit.output(x[:, -c.readout_len:], c.temb)  # per token, so slicing first is exact
+        out = self.model.output(x[:, -tokens.readout_len:], c.temb)  # per token, so slicing first is exact
         return self.action_decoder(out, c.embodiment_id)
 
 
 class GR00TPhysicalMember(PhysicalMember):
     """A physical stream V_phi mirroring the DiT: same depth, heads, head_dim and block kinds,
     its own timestep encoder, AdaLN blocks, cross-attention to the same vl_embs (own
-    weights) and joint self-attention blocks; randomly initialised."""
+    weights) and joint self-attention blocks; randomly initialised.  The token bookkeeping is
+    ``PhysicalMember.embed``; this class embeds the future and conditions the blocks."""
+
+    #: tau at which a sample is clean (GR00T: 1), the AdaLN time of a past-only pass
+    flow_clean_time = CLEAN_AT_ONE.clean_time
 
     def __init__(self, config: GR00TConfig, dim: int):
         super().__init__()
-        self.config, self.dim = config, dim
+        self.config, self.dim, self.horizon, self.width = config, dim, config.horizon, config.width
         D = config.width
         self.model = DiT(config.num_heads, config.head_dim, config.num_layers, config.cond_dim, None, config.dropout)
         self.future_encoder = FutureEncoder(dim, D)
@@ -253,66 +221,60 @@ class GR00TPhysicalMember(PhysicalMember):
     def blocks(self) -> nn.ModuleList:  # type: ignore[override]
         return self.model.transformer_blocks
 
-    #: tau at which a sample is clean (GR00T: 1), the AdaLN time of a past-only pass
-    flow_clean_time = CLEAN_AT_ONE.clean_time
+    def _t_disc(self, tau: Tensor, batch_size: int) -> Tensor:
+        return discretise(tau.expand(batch_size) if tau.dim() == 0 else tau, self.config.num_timestep_buckets)
 
-    @property
-    def width(self) -> int:
-        return self.config.width
+    def embed_future(self, ctx: GR00TContext, noisy: Tensor, tau: Tensor) -> Tensor:
+        """m^tau [B, H, d], tau [B] -> future_encoder(m^tau, t_disc) + P[:H]  [B, H, D]."""
+        H = noisy.shape[1]
+        return self.future_encoder(noisy, self._t_disc(tau, noisy.shape[0])) + self.position_embedding.weight[:H][None]
 
-    def embed(
-        self,
-        ctx: GR00TContext,
-        noisy: Tensor | None,
-        tau: Tensor | None,
-        past: Tensor | None = None,
-        present: Tensor | None = None,
-        **_: Any,
-    ) -> MemberTokens:
-        """noisy future m^tau_{t+1:t+H} [B, H, d], tau [B], past tokens [B, Tp, D] (no noise)
-        -> [past, future tokens] [B, Tp + H, D].  present [B] bool: False masks the whole
-        stream out of the joint attention (absent or failed sensor).
-
-        noisy=None (the no-future-prediction ablation): past tokens only; the AdaLN time is
-        tau when given, else the clean time tau = 1."""
-        cfg = self.config
-        if noisy is None and past is None:
-            raise ValueError("gr00t_n15 physical member needs past tokens [B, Tp, D], a noisy future [B, H, d], or both")
-        if past is not None and (past.dim() != 3 or past.shape[-1] != cfg.width):
-            raise ValueError(f"gr00t_n15 stream past tokens must be [B, Tp, D={cfg.width}], got {list(past.shape)}")
-        B = (noisy if noisy is not None else past).shape[0]
+    def condition(self, ctx: GR00TContext, tau: Tensor | None, batch_size: int, num_future: int) -> DiTCond:
+        """AdaLN time embedding of tau (the clean time tau = 1 on a past-only pass without tau)
+        and the cross-attention memory vl_embs."""
         if tau is None:
-            if noisy is not None:
-                raise ValueError("a gr00t_n15 stream's noisy future window needs its flow time tau [B]")
-            tau = torch.full((B,), self.flow_clean_time, device=past.device)
-        t_disc = discretise(tau.expand(B) if tau.dim() == 0 else tau, cfg.num_timestep_buckets)
-        parts, H = ([] if past is None else [past]), 0
-        if noisy is not None:
-            if noisy.shape[-1] != self.dim:
-                raise ValueError(f"physical stream built for {self.dim} channels got a future window of {noisy.shape[-1]}")
-            H = noisy.shape[1]
-            if H > cfg.horizon:
-                raise ValueError(f"future window of {H} steps exceeds the stream's horizon {cfg.horizon}")
-            parts.append(self.future_encoder(noisy, t_disc) + self.position_embedding.weight[:H][None])
-        x = torch.cat(parts, dim=1)
-        T = x.shape[1]
-        valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
-        if present is not None:
-            valid = valid & present.to(torch.bool).reshape(B, 1)
-        cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, H)
-        return MemberTokens(x=x, valid=valid, ar=torch.zeros(T, dtype=torch.long, device=x.device), cond=cond)
+            tau = torch.full((batch_size,), self.flow_clean_time, device=ctx.vl_embs.device)
+        temb = self.model.timestep_encoder(self._t_disc(tau, batch_size))
+        return DiTCond(temb, ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id)
 
-    def readout(self, x: Tensor, tokens: MemberTokens) -> Tensor:
-        """Final hidden [B, T, D] -> the future tokens after the output AdaLN [B, H, D]."""
-        c: DiTCond = tokens.cond
-        if c.readout_len == 0:
-            raise ValueError("this gr00t_n15 stream pass had no future tokens to read out (embedded with noisy=None)")
-        return self.model.output(x[:, -c.readout_len:], c.temb)
+    def read_future(self, x: Tensor, tokens: MemberTokens) -> Tensor:
+        """The future tokens' final hidden [B, H, D] -> after the output AdaLN [B, H, D]."""
+        return self.model.output(x, tokens.cond.temb)
 
 
 # -- the expert ---------------------------------------------------------------------------------
+ACTION_PREFIX = "action."  # the action member's key prefix, absent from the checkpoint layout
+
+
+#: the released head's module order (its state-dict and initialisation order)
+CHECKPOINT_ORDER = ("model", "state_encoder", "action_encoder", "action_decoder", "future_tokens", "vlln",
+                    "vl_self_attention", "position_embedding")
+
+
+def _drop_action_prefix(module: nn.Module, state_dict: dict, prefix: str, local_metadata: Any) -> None:
+    """state_dict post-hook: ``<prefix>action.model.x`` -> ``<prefix>model.x``, in the released
+    checkpoint's key order.  This expert's keys are the last ones in ``state_dict`` here."""
+    ours = [k for k in state_dict if k.startswith(prefix)]
+    entries = [(k[len(prefix):].removeprefix(ACTION_PREFIX), state_dict.pop(k)) for k in ours]
+    rank = {name: i for i, name in enumerate(CHECKPOINT_ORDER)}
+    entries.sort(key=lambda e: rank.get(e[0].split(".")[0], len(rank)))  # stable: keeps order inside a module
+    for name, value in entries:
+        state_dict[prefix + name] = value
+
+
+def _add_action_prefix(module: nn.Module, state_dict: dict, prefix: str, *args: Any) -> None:
+    """load_state_dict pre-hook: the checkpoint layout's ``<prefix>model.x`` -> ``<prefix>action.model.x``."""
+    owned = tuple(prefix + name + "." for name in module.action._modules)
+    for key in [k for k in state_dict if k.startswith(owned)]:
+        state_dict[prefix + ACTION_PREFIX + key[len(prefix):]] = state_dict.pop(key)
+
+
 class GR00T_N15(ActionExpert):
-    """GR00T N1.5 flow-matching DiT head.  configs: "small" (CPU tests) and "full" (released)."""
+    """GR00T N1.5 flow-matching DiT head.  configs: "small" (CPU tests) and "full" (released).
+
+    Members: [action] (``GR00TActionMember``, registered as ``self.action``).  The state dict
+    keeps the released checkpoint's layout: the action member's keys appear without their
+    ``action.`` prefix (a pair of state-dict hooks), beside ``vlln`` and ``vl_self_attention``."""
 
     name: ClassVar[str] = "gr00t_n15"
     flow = CLEAN_AT_ONE
@@ -332,21 +294,22 @@ class GR00T_N15(ActionExpert):
     def __init__(self, config: GR00TConfig):
         super().__init__(config)
         c = config
-        D = c.width
-        self.model = DiT(c.num_heads, c.head_dim, c.num_layers, c.cond_dim, c.hidden_size, c.dropout)
-        self.state_encoder = CategorySpecificMLP(c.num_embodiments, c.state_dim, c.hidden_size, D)
-        self.action_encoder = MultiEmbodimentActionEncoder(c.action_dim, D, c.num_embodiments)
-        self.action_decoder = CategorySpecificMLP(c.num_embodiments, c.hidden_size, c.hidden_size, c.action_dim)
-        self.future_tokens = nn.Embedding(c.num_future_tokens, D)
-        nn.init.normal_(self.future_tokens.weight, std=0.02)
+        self.action = GR00TActionMember(c)
         self.vlln = nn.LayerNorm(c.cond_dim) if c.use_vlln else None
         self.vl_self_attention = (
             SelfAttentionTransformer(c.cond_dim, c.vl_heads, c.vl_head_dim, c.vl_layers, c.dropout) if c.use_vlln else None
         )
-        self.position_embedding = nn.Embedding(c.max_seq_len, D) if c.add_pos_embed else None
-        if self.position_embedding is not None:
-            nn.init.normal_(self.position_embedding.weight, std=0.02)
-        self.__dict__["_members"] = None  # a plain attribute: the view must not register twice
+        self.action.init_position_embedding()
+        self.register_state_dict_post_hook(_drop_action_prefix)
+        self.register_load_state_dict_pre_hook(_add_action_prefix)
+
+    # the action member's modules under their checkpoint names
+    model = property(lambda self: self.action.model)
+    state_encoder = property(lambda self: self.action.state_encoder)
+    action_encoder = property(lambda self: self.action.action_encoder)
+    action_decoder = property(lambda self: self.action.action_decoder)
+    future_tokens = property(lambda self: self.action.future_tokens)
+    position_embedding = property(lambda self: self.action.position_embedding)
 
     @property
     def width(self) -> int:
@@ -372,16 +335,36 @@ class GR00T_N15(ActionExpert):
         return GR00TContext(h, mask, self.state_encoder(state, ids), ids)
 
     def members(self) -> list[Member]:
-        if self.__dict__["_members"] is None:
-            self.__dict__["_members"] = [GR00TActionMember(self)]
-        return self.__dict__["_members"]
+        return [self.action]
 
     @classmethod
-    def from_checkpoint(cls, path) -> tuple["GR00T_N15", Any]:
-        """An Isaac-GR00T / LeRobot N1.5 checkpoint (file, shard index or folder)."""
-        from moss_core.checkpoints.gr00t import gr00t_from_checkpoint
+    def state_shapes(cls, config: GR00TConfig) -> dict[str, tuple[int, ...]]:
+        """Every state-dict key of GR00T_N15(config) and its shape (built on the meta device)."""
+        with torch.device("meta"):
+            expert = cls(config)
+        return {k: tuple(v.shape) for k, v in expert.state_dict().items()}
 
-        return gr00t_from_checkpoint(path, dtype=torch.float32)
+    @classmethod
+    def read_checkpoint(cls, path, **kwargs: Any) -> tuple[GR00TConfig, dict[str, Tensor], conversion.LoadReport]:
+        """An Isaac-GR00T / LeRobot N1.5 checkpoint's action head -> (config, state dict, report);
+        ``conversion.read_action_head`` documents the keyword arguments."""
+        return conversion.read_action_head(path, cls.state_shapes, **kwargs)
+
+    @classmethod
+    def from_checkpoint(cls, path, dtype: torch.dtype | None = torch.float32,
+                        **kwargs: Any) -> tuple["GR00T_N15", conversion.LoadReport]:
+        """Build from an Isaac-GR00T / LeRobot N1.5 checkpoint (file, shard index or folder),
+        in ``dtype`` (None: the checkpoint's dtype)."""
+        cfg, state, report = cls.read_checkpoint(path, **kwargs)
+        with torch.device("meta"):
+            expert = cls(cfg)
+        expert = expert.to_empty(device="cpu").to(dtype or next(iter(state.values())).dtype)
+        conversion.load_into(expert, state)
+        return expert, report
+
+    def save_checkpoint(self, folder, max_shard_bytes: int | None = None, prefix: str = conversion.HEAD) -> list:
+        """Write the released layout (``conversion.save_action_head``) -> the written paths."""
+        return conversion.save_action_head(self.state_dict(), self.config, folder, max_shard_bytes, prefix)
 
     def mirror(self, dim: int) -> GR00TPhysicalMember:
         return GR00TPhysicalMember(self.config, dim)
@@ -400,16 +383,5 @@ class GR00T_N15(ActionExpert):
         noisy = self.flow.interpolate(actions, noise, tau)
         return flow_loss(self.velocity(obs, noisy, tau), self.flow.target(actions, noise), action_mask)
 
-    @torch.no_grad()
-    def sample(self, obs: Observation, noise: Tensor) -> Tensor:
-        """Euler from A^0 = noise [B, H, A]: A += v_psi(A, tau_k) / n at tau_k = k / n."""
-        from moss_core.mixture import run_mixture
-
-        ctx = self.observe(obs)
-        (member,) = self.members()
-        x = noise
-        for tau_k, dt in self.flow.schedule(self.config.num_inference_steps):
-            tau = torch.full((x.shape[0],), tau_k, dtype=x.dtype, device=x.device)
-            tokens = member.embed(ctx, x, tau)
-            x = x + dt * member.readout(run_mixture([member], [tokens]).hidden[0], tokens)
-        return x
+    # Sampling is ActionExpert.sample: Euler from A^0 = noise, A += v_psi(A, tau_k) / n at
+    # tau_k = k / n.

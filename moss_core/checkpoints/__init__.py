@@ -1,1 +1,0 @@
-"""Loaders for released expert checkpoints (safetensors, single file, sharded or a folder)."""
