@@ -11,6 +11,9 @@ through here, so there is one behaviour to reason about after a kill or a full d
 
 ``atomic_path(target)`` serves writers that insist on a path of their own (pyarrow,
 ``safetensors.torch.save_file``); ``atomic_dir(target)`` does the same for a folder.
+
+Released checkpoints (safetensors, one file or shards + index) are found by
+``resolve_safetensors`` and written by ``write_sharded``.
 """
 
 from __future__ import annotations
@@ -18,11 +21,16 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import secrets
 import shutil
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from safetensors.torch import save_file
+from torch import Tensor
 
 
 class CheckpointError(ValueError):
@@ -115,3 +123,108 @@ def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+# -- safetensors file sets (released checkpoints: one file, or shards + an index) ---------------
+SAFETENSORS_SINGLE = "model.safetensors"
+SAFETENSORS_INDEX = "model.safetensors.index.json"
+_SHARD = re.compile(r"model-\d{5}-of-\d{5}\.safetensors")
+
+
+@dataclass
+class SafetensorsFiles:
+    """Where a checkpoint's tensors are.
+
+    files:      the .safetensors files to read, each once, sorted
+    weight_map: tensor key -> file, from a shard index (None for a single file or a folder
+                of loose files)
+    folder:     the folder the checkpoint lives in (where its config.json would be)
+    """
+
+    files: list[Path]
+    weight_map: dict[str, Path] | None
+    folder: Path
+
+
+def resolve_safetensors(path: str | os.PathLike) -> SafetensorsFiles:
+    """A ``.safetensors`` file, a shard index (``*.index.json``) or a folder -> its file set.
+
+    A folder is read by the first of: ``model.safetensors.index.json``, ``model.safetensors``,
+    every ``*.safetensors`` in it.  The index goes first because an older writer could leave
+    a stale single file beside a newer sharded save (``write_sharded`` now removes it).
+    Raises CheckpointError naming the path: absent, not one of these, an index without a
+    ``weight_map``, or naming shards that do not exist."""
+    path = Path(path)
+    if path.is_dir():
+        if (path / SAFETENSORS_INDEX).exists():
+            return resolve_safetensors(path / SAFETENSORS_INDEX)
+        if (path / SAFETENSORS_SINGLE).exists():
+            return SafetensorsFiles([path / SAFETENSORS_SINGLE], None, path)
+        found = sorted(path.glob("*.safetensors"))
+        if not found:
+            raise CheckpointError(f"{path} holds no {SAFETENSORS_INDEX}, {SAFETENSORS_SINGLE} or *.safetensors file")
+        return SafetensorsFiles(found, None, path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.name.endswith(".json"):
+        try:
+            weight_map = json.loads(path.read_text()).get("weight_map")
+        except (json.JSONDecodeError, AttributeError) as exc:
+            raise CheckpointError(f"shard index {path} is not a JSON object: {exc}") from None
+        if not isinstance(weight_map, dict):
+            raise CheckpointError(f"shard index {path} has no 'weight_map' object")
+        mapped = {key: path.parent / name for key, name in weight_map.items()}
+        files = sorted(set(mapped.values()))
+        missing = [str(f) for f in files if not f.exists()]
+        if missing:
+            raise CheckpointError(f"shard(s) named in {path} are missing: {', '.join(missing)}")
+        return SafetensorsFiles(files, mapped, path.parent)
+    if path.suffix == ".safetensors":
+        return SafetensorsFiles([path], None, path.parent)
+    raise CheckpointError(f"{path}: expected a .safetensors file, a *.index.json shard index or a folder")
+
+
+def write_sharded(tensors: dict[str, Tensor], folder: str | os.PathLike, max_shard_bytes: int | None = None,
+                  metadata: dict[str, str] | None = None) -> list[Path]:
+    """Write ``tensors`` (in their order) into ``folder`` as ``model.safetensors``, or, when they
+    exceed ``max_shard_bytes``, as shards ``model-0000i-of-0000n.safetensors`` plus
+    ``model.safetensors.index.json`` (``{"metadata": {"total_size"}, "weight_map"}``).
+
+    Every file is written atomically; afterwards the folder holds one form only: the other
+    form and any shard of an earlier save that this one did not write are removed.
+    -> the written paths (shards first, then the index)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {"format": "pt"} if metadata is None else metadata
+    shards: list[dict[str, Tensor]] = [{}]
+    size = 0
+    for key, value in tensors.items():
+        nbytes = value.numel() * value.element_size()
+        if max_shard_bytes is not None and shards[-1] and size + nbytes > max_shard_bytes:
+            shards.append({})
+            size = 0
+        shards[-1][key] = value
+        size += nbytes
+    written: list[Path] = []
+    if len(shards) == 1:
+        with atomic_path(folder / SAFETENSORS_SINGLE) as tmp:
+            save_file(shards[0], str(tmp), metadata=meta)
+        written.append(folder / SAFETENSORS_SINGLE)
+    else:
+        weight_map = {}
+        for i, shard in enumerate(shards, 1):
+            name = f"model-{i:05d}-of-{len(shards):05d}.safetensors"
+            with atomic_path(folder / name) as tmp:
+                save_file(shard, str(tmp), metadata=meta)
+            weight_map.update({key: name for key in shard})
+            written.append(folder / name)
+        total = sum(v.numel() * v.element_size() for v in tensors.values())
+        written.append(atomic_write_json(folder / SAFETENSORS_INDEX, {"metadata": {"total_size": total},
+                                                                      "weight_map": weight_map}))
+    keep = set(written)
+    stale = [folder / SAFETENSORS_INDEX, folder / SAFETENSORS_SINGLE]
+    stale += [f for f in folder.iterdir() if _SHARD.fullmatch(f.name)]
+    for f in stale:
+        if f not in keep and f.exists():
+            f.unlink()
+    return written

@@ -13,8 +13,8 @@ import torch
 from safetensors.torch import save_file
 
 from moss_core.experts.base import Observation
-from moss_core.experts.gr00t_n15.conversion import CheckpointError
 from moss_core.experts.gr00t_n15.modeling import GR00T_N15, discretise
+from moss_core.io import CheckpointError
 from moss_core.mixture import run_mixture
 from tests.reference import gr00t_reference as ref
 

@@ -9,9 +9,9 @@ import torch
 from safetensors.torch import save_file
 
 from moss_core.experts.base import Observation
-from moss_core.experts.pi0.conversion import CheckpointError
 from moss_core.experts.pi0.modeling import PI0, PI0Config
 from moss_core.flow import NOISE_AT_ONE
+from moss_core.io import CheckpointError
 from moss_core.mixture import run_mixture
 from tests.reference import pi0_reference as ref
 

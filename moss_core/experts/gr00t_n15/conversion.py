@@ -26,7 +26,6 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,14 +33,12 @@ from pathlib import Path
 from typing import Any
 
 from safetensors import safe_open
-from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from moss_core.experts.gr00t_n15.config import GR00TConfig
+from moss_core.io import CheckpointError, atomic_write_json, resolve_safetensors, write_sharded
 
 HEAD = "action_head."
-INDEX = "model.safetensors.index.json"
-SINGLE = "model.safetensors"
 
 # action_head_cfg field -> GR00TConfig field
 CONFIG_FIELDS = {
@@ -67,10 +64,6 @@ DIT_FIELDS = {
 VL_FIELDS = {"num_layers": "vl_layers", "num_attention_heads": "vl_heads", "attention_head_dim": "vl_head_dim"}
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that does not fit gr00t_n15; the message names the tensor or field."""
-
-
 @dataclass
 class LoadReport:
     files: list[str]
@@ -94,30 +87,6 @@ class LoadReport:
 
 
 # -- reading ------------------------------------------------------------------------------------
-def _files(path: Path) -> tuple[list[Path], dict[str, Path] | None, Path]:
-    """-> (safetensors files, key -> file map for sharded checkpoints, folder)."""
-    if path.is_dir():
-        if (path / INDEX).exists():
-            return _files(path / INDEX)
-        if (path / SINGLE).exists():
-            return [path / SINGLE], None, path
-        found = sorted(path.glob("*.safetensors"))
-        if not found:
-            raise CheckpointError(f"{path} holds no {INDEX}, {SINGLE} or *.safetensors file")
-        return found, None, path
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    if path.name.endswith(".index.json"):
-        index = json.loads(path.read_text())
-        if "weight_map" not in index:
-            raise CheckpointError(f"{path} has no 'weight_map'")
-        weight_map = {k: path.parent / f for k, f in index["weight_map"].items()}
-        return sorted(set(weight_map.values())), weight_map, path.parent
-    if path.suffix == ".safetensors":
-        return [path], None, path.parent
-    raise CheckpointError(f"{path}: expected a .safetensors file, a *.index.json or a folder")
-
-
 def _head_key(key: str) -> tuple[str, str] | None:
     """'_groot_model.action_head.model.x' -> ('_groot_model.', 'model.x'); None if not head."""
     i = key.find(HEAD)
@@ -247,16 +216,13 @@ def read_action_head(
     returns:   (config, state_dict with ``action_head.`` and its prefix removed, report)
     raises CheckpointError naming missing tensors, or a tensor whose shape does not match.
     """
-    files, weight_map, folder = _files(Path(path))
+    found = resolve_safetensors(path)
+    files, folder = found.files, found.folder
     key_file: dict[str, Path] = {}
     for f in files:
         with safe_open(str(f), framework="pt") as sf:
             for k in sf.keys():
                 key_file[k] = f
-    if weight_map is not None:
-        missing_files = sorted({str(f) for f in weight_map.values() if not f.exists()})
-        if missing_files:
-            raise CheckpointError(f"shard(s) named in the index are missing: {', '.join(missing_files)}")
 
     head: dict[str, str] = {}  # stripped key -> stored key
     prefixes: set[str] = set()
@@ -337,18 +303,6 @@ def load_into(expert: nn.Module, state_dict: dict[str, Tensor]) -> None:
 
 
 # -- writing ------------------------------------------------------------------------------------
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_action_head(
     state_dict: dict[str, Tensor],
     config: GR00TConfig,
@@ -358,39 +312,13 @@ def save_action_head(
 ) -> list[Path]:
     """Write the expert in the released layout: ``config.json`` (with action_head_cfg) and
     ``model.safetensors``, or shards ``model-0000i-of-0000n.safetensors`` plus
-    ``model.safetensors.index.json`` when the tensors exceed ``max_shard_bytes``.  Each file
-    is written atomically.  Returns the written paths."""
+    ``model.safetensors.index.json`` when the tensors exceed ``max_shard_bytes``
+    (``moss_core.io.write_sharded``: atomic, stale shards removed).  Returns the written paths."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
-    shards: list[dict[str, Tensor]] = [{}]
-    size = 0
-    for k, v in tensors.items():
-        n = v.numel() * v.element_size()
-        if max_shard_bytes is not None and shards[-1] and size + n > max_shard_bytes:
-            shards.append({})
-            size = 0
-        shards[-1][k] = v
-        size += n
-    written = []
-    meta = {"format": "pt"}
-    if len(shards) == 1:
-        p = folder / SINGLE
-        _atomic(p, lambda t: save_file(shards[0], t, metadata=meta))
-        written.append(p)
-    else:
-        weight_map = {}
-        for i, shard in enumerate(shards):
-            name = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
-            _atomic(folder / name, lambda t, s=shard: save_file(s, t, metadata=meta))
-            weight_map.update({k: name for k in shard})
-            written.append(folder / name)
-        total = sum(v.numel() * v.element_size() for v in tensors.values())
-        index = {"metadata": {"total_size": total}, "weight_map": weight_map}
-        _atomic(folder / INDEX, lambda t: Path(t).write_text(json.dumps(index, indent=2)))
-        written.append(folder / INDEX)
+    written = write_sharded(tensors, folder, max_shard_bytes)
     released = {"model_type": "gr00t_n1_5", "action_horizon": config.horizon, "action_dim": config.action_dim,
                 "action_head_cfg": config_to_action_head_cfg(config)}
-    _atomic(folder / "config.json", lambda t: Path(t).write_text(json.dumps(released, indent=2)))
+    written.append(atomic_write_json(folder / "config.json", released))
     written.append(folder / "config.json")
     return written

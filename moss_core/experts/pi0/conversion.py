@@ -42,9 +42,9 @@ from typing import Any
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 
 from moss_core.experts.pi0.config import VARIANTS, GemmaConfig, PI0Config
+from moss_core.io import CheckpointError, atomic_write_json, resolve_safetensors, write_sharded
 
 ROOT = "model.paligemma_with_expert."
 EXPERT = ROOT + "gemma_expert.model."
@@ -54,12 +54,6 @@ LM_LAYOUTS = {
 }
 DEFAULT_LAYOUT = "model_language_model"
 PROJECTIONS = ("state_proj", "action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "action_out_proj")
-INDEX_NAME = "model.safetensors.index.json"
-SINGLE_NAME = "model.safetensors"
-
-
-class CheckpointError(ValueError):
-    """A pi0 checkpoint that does not fit: the message names the tensors and shapes."""
 
 
 @dataclass
@@ -122,27 +116,9 @@ class _Tensors:
     """Lazy view of a (possibly sharded) safetensors checkpoint: normalised key -> shard."""
 
     def __init__(self, path: str | os.PathLike):
-        path = Path(path)
-        if path.is_dir():
-            if (path / SINGLE_NAME).exists():
-                files = [path / SINGLE_NAME]
-            elif (path / INDEX_NAME).exists():
-                files = self._from_index(path / INDEX_NAME)
-            else:
-                files = sorted(path.glob("*.safetensors"))
-                if not files:
-                    raise CheckpointError(f"no {SINGLE_NAME}, {INDEX_NAME} or *.safetensors in folder {path}")
-            folder = path
-        elif path.name.endswith(".json"):
-            files, folder = self._from_index(path), path.parent
-        elif path.suffix == ".safetensors":
-            files, folder = [path], path.parent
-        else:
-            raise CheckpointError(f"pi0 checkpoint must be a .safetensors file, a shard index .json or a folder, got {path}")
-        for f in files:
-            if not f.exists():
-                raise CheckpointError(f"checkpoint shard {f} does not exist")
-        self.path = path
+        found = resolve_safetensors(path)
+        files, folder = found.files, found.folder
+        self.path = Path(path)
         self.shard: dict[str, Path] = {}
         self.raw_key: dict[str, str] = {}
         for f in files:
@@ -152,15 +128,6 @@ class _Tensors:
                     self.shard[n], self.raw_key[n] = f, k
         cfg = folder / "config.json"
         self.config: dict[str, Any] | None = json.loads(cfg.read_text()) if cfg.exists() else None
-
-    @staticmethod
-    def _from_index(index: Path) -> list[Path]:
-        if not index.exists():
-            raise CheckpointError(f"shard index {index} does not exist")
-        weight_map = json.loads(index.read_text()).get("weight_map")
-        if not isinstance(weight_map, dict):
-            raise CheckpointError(f"shard index {index} has no 'weight_map' object")
-        return [index.parent / name for name in sorted(set(weight_map.values()))]
 
     def shape(self, key: str) -> tuple[int, ...]:
         with safe_open(self.shard[key], framework="pt") as h:
@@ -310,48 +277,18 @@ def _config_json(config: PI0Config) -> dict[str, Any]:
     return out
 
 
-def _write_atomic(write, target: Path) -> None:
-    tmp = target.with_name(target.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, target)
-
-
 def save_pi0(parameters: dict[str, torch.Tensor], config: PI0Config, folder: str | os.PathLike, *,
              layout: str = DEFAULT_LAYOUT, max_shard_bytes: int | None = None) -> Path:
     """Write an expert's parameters ({moss name: tensor}) in the LeRobot layout (+ config.json).
 
     One ``model.safetensors``, or with ``max_shard_bytes`` shards
-    ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``.  Files are
-    written atomically (temp file + rename).  Only the tensors moss uses are written (no
-    vision tower / embeddings), so load -> save -> load is bit-identical.  -> the folder.
+    ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``; files are
+    written atomically and stale shards removed (``moss_core.io.write_sharded``).  Only the
+    tensors moss uses are written (no vision tower / embeddings), so load -> save -> load is
+    bit-identical.  -> the folder.
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in parameters.items()}
-    shards: list[dict[str, torch.Tensor]] = [{}]
-    size = 0
-    for key in sorted(tensors):
-        nbytes = tensors[key].numel() * tensors[key].element_size()
-        if max_shard_bytes is not None and shards[-1] and size + nbytes > max_shard_bytes:
-            shards.append({})
-            size = 0
-        shards[-1][key] = tensors[key]
-        size += nbytes
-    metadata = {"format": "pt"}
-    if len(shards) == 1:
-        _write_atomic(lambda p: save_file(shards[0], str(p), metadata=metadata), folder / SINGLE_NAME)
-        stale = folder / INDEX_NAME
-    else:
-        weight_map = {}
-        for i, shard in enumerate(shards, 1):
-            name = f"model-{i:05d}-of-{len(shards):05d}.safetensors"
-            _write_atomic(lambda p, s=shard: save_file(s, str(p), metadata=metadata), folder / name)
-            weight_map.update({k: name for k in shard})
-        index = {"metadata": {"total_size": sum(t.numel() * t.element_size() for t in tensors.values())},
-                 "weight_map": weight_map}
-        _write_atomic(lambda p: p.write_text(json.dumps(index, indent=2)), folder / INDEX_NAME)
-        stale = folder / SINGLE_NAME
-    if stale.exists():  # a folder holds one form, never both
-        stale.unlink()
-    _write_atomic(lambda p: p.write_text(json.dumps(_config_json(config), indent=2)), folder / "config.json")
+    write_sharded({key: tensors[key] for key in sorted(tensors)}, folder, max_shard_bytes)
+    atomic_write_json(folder / "config.json", _config_json(config))
     return folder
