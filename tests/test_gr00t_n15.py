@@ -293,3 +293,19 @@ def test_mirror_past_only_pass():
         stream.readout(past, tokens)
     with pytest.raises(ValueError, match="needs its flow time"):
         stream.embed(ctx, torch.randn(2, 16, 6), None, past=past)
+
+
+def test_action_member_is_a_registered_owner_and_keys_keep_the_checkpoint_layout():
+    """Like pi0's members, GR00T's action member is a real child module that owns its
+    parameters; the expert's state dict still has the released layout (no 'action.')."""
+    expert = GR00T_N15.from_size("small")
+    (action,) = expert.members()
+    assert any(child is action for child in expert.children())
+    assert {id(p) for p in action.parameters()} <= {id(p) for p in expert.parameters()}
+    keys = list(expert.state_dict())
+    assert not any(k.startswith("action.") for k in keys)
+    assert {k.split(".")[0] for k in keys} == {"model", "state_encoder", "action_encoder", "action_decoder",
+                                               "future_tokens", "vlln", "vl_self_attention", "position_embedding"}
+    other = GR00T_N15.from_size("small")
+    other.load_state_dict(expert.state_dict(), strict=True)
+    assert all(torch.equal(a, b) for a, b in zip(expert.parameters(), other.parameters()))
