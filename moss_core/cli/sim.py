@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
@@ -134,10 +133,10 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  {reason or 'unknown'}: {count}")
         res["checkpoint"] = str(checkpoint)
         if out is not None:
+            from moss_core.io import atomic_write_json
+
             out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_name(f".{out.name}.tmp")
-            tmp.write_text(json.dumps(res, indent=2))
-            tmp.replace(out)
+            atomic_write_json(out, res)
             typer.echo(f"results written to {out}")
         if rerun is not None:
             rec = res["per_episode"][0]
