@@ -1,7 +1,8 @@
 """A complete third-party modality plugin: a 4-beam proximity sensor.
 
 The minimal spec is one line (``ModalitySpec(name="proximity", dim=4)``); this one also
-brings its own encoder, prediction head and a robosuite sensor adapter.  In your package:
+brings its own encoder and prediction head, and names its robosuite sensor adapter
+(``proximity_robosuite.py``, imported only when a simulator asks for it).  In your package:
 
     [project.entry-points."moss.modalities"]
     proximity = "my_pkg.proximity_plugin:proximity"
@@ -9,7 +10,6 @@ brings its own encoder, prediction head and a robosuite sensor adapter.  In your
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -39,30 +39,13 @@ class MLPHead(nn.Module):
         return self.net(tokens)
 
 
-class ProximitySensor:
-    """robosuite adapter: distance from the end effector to the table along 4 beams (m)."""
-
-    dim = 4
-
-    def __init__(self, env):
-        self.env = env
-
-    def reset(self) -> None:
-        pass
-
-    def read(self) -> np.ndarray:
-        robot = self.env.robots[0]
-        eef = self.env.sim.data.site_xpos[robot.eef_site_id["right"]]
-        height = float(eef[2] - self.env.table_offset[2])
-        return np.full(4, height, dtype=np.float32)
-
-
 proximity = ModalitySpec(
     name="proximity",
     dim=4,
     encoder=ConvEncoder,
     head=MLPHead,
     units="m",
-    sensors={"robosuite": "proximity_plugin:ProximitySensor"},
-    description="4 time-of-flight beams",
+    sensors={"robosuite": "proximity_robosuite:ProximitySensor"},
+    channel_names=("beam_front", "beam_back", "beam_left", "beam_right"),
+    description="4 time-of-flight beams pointing down from the gripper",
 )
