@@ -66,3 +66,105 @@ def test_sensor_adapter_feeds_the_simulator(proximity):
         assert obs["observation.proximity"][0] < first[0]  # moving down brings the table closer
     finally:
         env.close()
+
+
+# -- every code block of docs/plugins.md -------------------------------------------------------
+PLUGINS_MD = EXAMPLES.parent / "plugins.md"
+EXAMPLE_FILES = sorted(p for p in EXAMPLES.iterdir() if p.suffix in (".py", ".toml"))
+
+
+def code_blocks(lang: str) -> list[str]:
+    """The ```lang fenced blocks of docs/plugins.md, in order."""
+    blocks, current = [], None
+    for line in PLUGINS_MD.read_text().splitlines():
+        if current is None and line.strip() == f"```{lang}":
+            current = []
+        elif current is not None and line.strip() == "```":
+            blocks.append("\n".join(current))
+            current = None
+        elif current is not None:
+            current.append(line)
+    return blocks
+
+
+def excerpt_of(block: str) -> Path | None:
+    """The example file that contains ``block`` as consecutive lines, if any."""
+    want = block.strip("\n").splitlines()
+    for path in EXAMPLE_FILES:
+        lines = path.read_text().splitlines()
+        if any(lines[i : i + len(want)] == want for i in range(len(lines) - len(want) + 1)):
+            return path
+    return None
+
+
+def resolve_target(target: str):
+    """An entry point's "module:attr"; ``my_pkg.`` stands for docs/examples (on sys.path)."""
+    import importlib
+
+    module, _, attr = target.removeprefix("my_pkg.").partition(":")
+    obj = importlib.import_module(module)
+    for part in attr.split(".") if attr else []:
+        obj = getattr(obj, part)
+    return obj
+
+
+def test_plugins_md_has_the_tutorial_blocks():
+    assert len(code_blocks("python")) >= 5 and len(code_blocks("toml")) >= 3 and len(code_blocks("bash")) >= 2
+
+
+@pytest.mark.parametrize("index", range(len(code_blocks("python"))))
+def test_python_block_is_an_excerpt_of_a_tested_example_or_runs(index):
+    """An excerpt of a docs/examples file (each is run by a test here) or a block that runs alone."""
+    block = code_blocks("python")[index]
+    if excerpt_of(block) is None:
+        exec(compile(block, f"docs/plugins.md python block {index}", "exec"), {})
+
+
+@pytest.mark.parametrize("index", range(len(code_blocks("toml"))))
+def test_toml_block_parses_and_its_entry_points_resolve(index):
+    import tomllib
+
+    from moss_core.backbones import Backbone
+    from moss_core.experts.base import ActionExpert
+    from moss_core.specs import EmbodimentSpec, ModalitySpec
+
+    data = tomllib.loads(code_blocks("toml")[index])
+    kinds = {"moss.modalities": ModalitySpec, "moss.experts": ActionExpert, "moss.backbones": Backbone,
+             "moss.embodiments": EmbodimentSpec}
+    groups = data.get("project", {}).get("entry-points", {})
+    for group, entries in groups.items():
+        for name, target in entries.items():
+            obj = resolve_target(target)
+            kind = kinds[group]
+            assert isinstance(obj, kind) or (isinstance(obj, type) and issubclass(obj, kind)), (group, name, obj)
+            if group == "moss.modalities":
+                assert obj.name == name  # the entry-point name is the spec's name
+    if not groups:  # an embodiment file
+        assert EmbodimentSpec.from_dict(data).sensors
+
+
+def test_every_bash_command_runs(proximity, tiny_expert, monkeypatch):
+    """`moss ...` lines run in-process (with the examples registered); `pytest FILE` runs FILE."""
+    import shlex
+    import subprocess
+    import sys
+
+    from typer.testing import CliRunner
+
+    from moss_core.cli.app import app
+
+    root = EXAMPLES.parents[1]
+    monkeypatch.chdir(root)
+    commands = [line for block in code_blocks("bash") for line in block.splitlines() if line.strip()]
+    assert any(c.startswith("moss ") for c in commands) and any(c.startswith("pytest ") for c in commands)
+    for command in commands:
+        words = shlex.split(command)
+        if words[0] == "moss":
+            result = CliRunner().invoke(app, words[1:])
+            assert result.exit_code == 0, (command, result.output)
+        else:
+            assert words[0] == "pytest", f"docs/plugins.md shows a command this test cannot run: {command}"
+            run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *words[1:]],
+                                 cwd=root, capture_output=True, text=True, timeout=300, check=False)
+            assert run.returncode == 0, (command, run.stdout[-3000:], run.stderr[-3000:])
+            assert " passed" in run.stdout and "skipped" not in run.stdout

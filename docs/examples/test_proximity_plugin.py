@@ -4,7 +4,6 @@ Run with ``pytest``: the kit's fixtures (``moss_sim_env``, ``moss_demo_episode``
 ``moss_task`` / ``moss_seed`` / ``moss_modalities`` knobs) come with moss, nothing to import.
 """
 
-import numpy as np
 import pytest
 from proximity_plugin import proximity
 
