@@ -98,42 +98,46 @@ def reading_bounds(spec: ModalitySpec) -> tuple[np.ndarray, np.ndarray] | None:
     """Per-channel ``(low [d], high [d])`` from ``spec.range``, or None when it declares none.
 
     ``range`` is read with ``getattr`` so this works with specs that have no such field.
-    Accepted forms: an object with ``low``/``high`` (or ``min``/``max``) attributes, a
-    ``(low, high)`` pair, or one number ``s`` (saturation at +-s); each bound a number or
-    one number per channel.  A malformed range raises ``AssertionError`` naming it.
+    Accepted forms: a ``SensorRange`` (anything with ``saturation``: each channel clips at
+    +-saturation), an object with ``low``/``high`` attributes, a ``(low, high)`` pair, or one
+    number ``s`` (+-s); each bound a number or one number per channel.  A malformed range
+    raises ``AssertionError`` naming it.
     """
     declared = getattr(spec, "range", None)
     if declared is None:
         return None
     who = f"modality '{spec.name}': range"
-    low = high = None
-    for lo_name, hi_name in (("low", "high"), ("min", "max")):
-        if hasattr(declared, lo_name) and hasattr(declared, hi_name):
-            low, high = getattr(declared, lo_name), getattr(declared, hi_name)
-            break
+    if hasattr(declared, "saturation"):  # moss_core.specs.SensorRange: each channel clips at +-saturation
+        saturation = np.abs(_per_channel(declared.saturation, spec.dim, f"{who}.saturation"))
+        low, high = -saturation, saturation
+    elif hasattr(declared, "low") and hasattr(declared, "high"):
+        low, high = declared.low, declared.high
+    elif isinstance(declared, (int, float)) and not isinstance(declared, bool):
+        low, high = -abs(declared), abs(declared)
+    elif isinstance(declared, Sequence) and not isinstance(declared, str) and len(declared) == 2:
+        low, high = declared
     else:
-        saturation = getattr(declared, "saturation", declared)
-        if isinstance(saturation, (int, float)) and not isinstance(saturation, bool):
-            low, high = -abs(saturation), abs(saturation)
-        elif isinstance(saturation, Sequence) and not isinstance(saturation, str) and len(saturation) == 2:
-            low, high = saturation
-        else:
-            raise AssertionError(f"{who}: expected (low, high), an object with low/high, or one number; got {declared!r}")
-    bounds = []
-    for label, value in (("low", low), ("high", high)):
-        try:
-            arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (spec.dim,)).copy()
-        except (TypeError, ValueError):
-            raise AssertionError(f"{who}.{label}: expected a number or {spec.dim} numbers (dim), got {value!r}") from None
-        if np.isnan(arr).any():
-            raise AssertionError(f"{who}.{label}: NaN in {value!r}")
-        bounds.append(arr)
+        raise AssertionError(
+            f"{who}: expected a SensorRange, (low, high), an object with low/high, or one number; got {declared!r}"
+        )
+    bounds = [_per_channel(value, spec.dim, f"{who}.{label}") for label, value in (("low", low), ("high", high))]
     low_arr, high_arr = bounds
     bad = np.flatnonzero(low_arr >= high_arr)
     if bad.size:
         c = int(bad[0])
         raise AssertionError(f"{who}: channel {c} has low {low_arr[c]:g} >= high {high_arr[c]:g}")
     return low_arr, high_arr
+
+
+def _per_channel(value, dim: int, who: str) -> np.ndarray:
+    """A number or ``dim`` numbers -> float64 ``[dim]``; anything else is an AssertionError naming ``who``."""
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (dim,)).copy()
+    except (TypeError, ValueError):
+        raise AssertionError(f"{who}: expected a number or {dim} numbers (dim), got {value!r}") from None
+    if np.isnan(arr).any():
+        raise AssertionError(f"{who}: NaN in {value!r}")
+    return arr
 
 
 # -- registry ----------------------------------------------------------------------------

@@ -139,11 +139,27 @@ def test_substep_the_env_never_calls_is_named():
     assert "overrides substep() but average_substeps is False" in msg
 
 
-def test_reading_outside_the_declared_range_is_named():
-    spec = _spec(EefHeight, channel_names=("a", "b", "c", "d"))
-    object.__setattr__(spec, "range", (0.0, 0.1))  # the gripper starts ~0.2 m above the table
+class Saturation:
+    """Stands in for moss_core.specs.SensorRange: each channel clips at +-saturation."""
+
+    def __init__(self, saturation, units=""):
+        self.saturation, self.units = saturation, units
+
+
+def _ranged(spec: ModalitySpec, saturation: float) -> ModalitySpec:
+    object.__setattr__(spec, "range", Saturation(saturation, spec.units))  # with or without a range field
+    return spec
+
+
+def test_a_reading_mostly_beyond_its_range_is_named():
+    spec = _ranged(_spec(EefHeight, units="m", channel_names=("a", "b", "c", "d")), 0.01)  # the eef stays > 1 cm up
     msg = _message(spec)
-    assert "adapter EefHeight: channel 0 (a) read 0.2" in msg and "outside spec.range [0, 0.1]" in msg
+    assert "adapter EefHeight: channel 0 (a) is beyond spec.range [-0.01, 0.01] in 100% of the frames" in msg
+    assert "check the reading's units or the range" in msg
+
+
+def test_a_range_the_readings_fit_passes():
+    check_sensor_adapter(_ranged(_spec(EefHeight, units="m"), 0.5))
 
 
 def test_demonstration_flags_contact_and_sim_env_takes_an_uninstalled_spec():

@@ -13,8 +13,9 @@ first problem:
 
 * the adapter builds, has ``dim`` equal to the spec's, and has ``reset``/``read``
   (and ``substep`` when ``average_substeps``; a ``substep`` the env would never call is named);
-* every reading is ``np.ndarray [dim]`` of dtype float32, finite, and inside ``spec.range``
-  when the spec declares one (saturation honoured);
+* every reading is ``np.ndarray [dim]`` of dtype float32 and finite; with a ``spec.range``
+  (the device's saturation, where the env clips readings), no channel sits beyond it in more
+  than a quarter of the episode's frames (a unit slip or a range that is too tight);
 * the reading reacts to contact or approach: it is not all zeros while the gripper touches
   something, and it differs between free-motion frames and contact frames;
 * the reset contract: after more control steps that were never read (the adapter's
@@ -48,6 +49,7 @@ RUNTIME_PACKAGE = "moss-testing"  # registry package name for specs registered f
 MIN_FRAMES = 3  # free-motion and contact frames each needed to judge a reaction
 UNREAD_STEPS = 3  # control steps left unread before the reset check
 RESET_FRAMES = 6  # frames compared against a freshly built adapter after the reset
+MAX_SATURATED_SHARE = 0.25  # a channel beyond spec.range in more of the episode's frames is misscaled
 
 
 @dataclass
@@ -246,15 +248,6 @@ class _Probe:
             raise AssertionError(
                 f"{self.label}: read() is not finite at frame {frame}: {self._channel(int(bad[0]))} = {value[bad[0]]}"
             )
-        if self.bounds is not None:
-            low, high = self.bounds
-            out = np.flatnonzero((value < low) | (value > high))
-            if out.size:
-                c = int(out[0])
-                raise AssertionError(
-                    f"{self.label}: {self._channel(c)} read {value[c]:g} {self.spec.units}".rstrip()
-                    + f" at frame {frame}, outside spec.range [{low[c]:g}, {high[c]:g}]"
-                )
         if keep:
             self.readings.append(value.copy())
         return value
@@ -280,10 +273,30 @@ def _check_in_episode(spec: ModalitySpec, who: str, factory, bounds, env: MossSi
             probe.read()
 
         episode = run_demonstration(env, seed, on_reset=on_reset, on_step=probe.read)
+        _check_saturation(probe, episode)
         _check_reaction(probe, episode)
         _check_reset_contract(probe, factory, env, seed, spec, who)
     finally:
         probe.close()
+
+
+def _check_saturation(probe: _Probe, episode: DemoEpisode) -> None:
+    """The env clips readings to ``spec.range``; an adapter whose readings sit beyond it most of the
+    time (a unit slip, mN for N, or a range that is too tight) would hand the policy a constant."""
+    if probe.bounds is None:
+        return
+    low, high = probe.bounds
+    readings = np.stack(probe.readings)  # [T+1, d]
+    share = ((readings < low) | (readings > high)).mean(axis=0)  # [d]
+    c = int(np.argmax(share))
+    if share[c] > MAX_SATURATED_SHARE:
+        peak = float(readings[np.argmax(np.abs(readings[:, c])), c])
+        units = f" {probe.spec.units}" if probe.spec.units else ""
+        raise AssertionError(
+            f"{probe.label}: {probe._channel(c)} is beyond spec.range [{low[c]:g}, {high[c]:g}] in {share[c]:.0%} of the "
+            f"frames of the {episode.task} demonstrator episode (seed {episode.seed}; peak {peak:g}{units}); at most "
+            f"{MAX_SATURATED_SHARE:.0%} may saturate: check the reading's units or the range"
+        )
 
 
 def _check_reaction(probe: _Probe, episode: DemoEpisode) -> None:
