@@ -119,7 +119,8 @@ def test_two_packages_claiming_one_name_is_a_clear_error(plugins):
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["build", "--modalities", "tactil"], "unknown modality 'tactil'; known modalities: force, tactile, torque, wrench (did you mean 'tactile'?)"),
+        # no list of the known modalities here: an installed third-party plugin adds to it
+        (["build", "--modalities", "tactil"], "unknown modality 'tactil'; known modalities: "),
         (["build", "--embodiment", "frank"], "did you mean 'franka'?"),
         (["build", "--expert", "groot"], "unknown expert 'groot'"),
         (["build", "--embodiment", "franka", "--modalities", "force"], "embodiment 'franka' has no sensor for modality 'force'"),
