@@ -116,23 +116,44 @@ def build_policy(
     weights: a pretrained expert checkpoint in its reference layout (GR00T N1.5: Isaac-GR00T /
              LeRobot safetensors; pi0: LeRobot), file, shard index or folder.  The expert's
              config is read from it (``size`` then only names the base the differences are
-             recorded against); the streams and backbone stay freshly initialised.  The
-             loader's report is kept as ``model.weights_report``.
+             recorded against); ``expert_overrides`` are set on top of the checkpoint's config
+             (e.g. ``mask_vl_padding=False``; one that changes a tensor shape is an error naming
+             the tensor); the streams and backbone stay freshly initialised, the backbone sized
+             to the width the expert attends to (``cond_dim``).  The loader's report is kept as
+             ``model.weights_report``, ``{"path", "sha256"}`` of the files as ``model.weights_source``.
     """
-    loaded, report = None, None
+    from moss_core.io import checkpoint_digest
+
+    loaded, report, source = None, None, None
     if weights is not None:
-        if expert_overrides:
-            raise SpecError("expert_overrides cannot be combined with weights: the checkpoint fixes the config")
         expert_cls = REGISTRY.get("experts", expert)
-        loaded, report = expert_cls.from_checkpoint(weights)
+        if size not in expert_cls.configs:
+            raise SpecError(f"expert '{expert}' has no size '{size}'; sizes: {', '.join(expert_cls.configs)}")
+        loaded, report = expert_cls.from_checkpoint(weights, **dict(expert_overrides or {}))
         expert_overrides = config_overrides(loaded.config, expert_cls.configs[size])
+        source = {"path": str(Path(weights).resolve()), "sha256": checkpoint_digest(weights),
+                  "layout": released_layout(report)}
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
         backbone_kwargs, expert_overrides,
     )
     model = build_from_config(config, loaded)
     model.weights_report = report
+    model.weights_source = source
     return model
+
+
+def released_layout(report: Any) -> dict[str, str]:
+    """How a loader's report says the checkpoint spelled its keys, for exporting back the same
+    way: GR00T's key prefix (``"action_head."`` or LeRobot's ``"_groot_model.action_head."``),
+    pi0's language-model layout."""
+    if report is None:
+        return {}
+    if hasattr(report, "prefix"):
+        return {"prefix": report.prefix + "action_head."}
+    if hasattr(report, "layout"):
+        return {"layout": report.layout}
+    return {}
 
 
 def example_batch(model: MossModel, batch_size: int = 1, context_tokens: int = 256, generator=None) -> dict[str, Any]:

@@ -19,6 +19,7 @@ Released checkpoints (safetensors, one file or shards + index) are found by
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -129,6 +130,17 @@ def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
 SAFETENSORS_SINGLE = "model.safetensors"
 SAFETENSORS_INDEX = "model.safetensors.index.json"
 _SHARD = re.compile(r"model-\d{5}-of-\d{5}\.safetensors")
+#: pickle checkpoints (torch.save): refused, they can run code when read
+PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl")
+
+
+def pickle_refusal(path: Path) -> CheckpointError:
+    """The one-line refusal of a pickle checkpoint, with the conversion command."""
+    return CheckpointError(
+        f"{path} is a pickle checkpoint ({path.suffix}); moss reads safetensors only. Convert it once with: "
+        f"python -c \"import torch; from safetensors.torch import save_file; "
+        f"save_file(torch.load('{path}', weights_only=True), '{path.with_suffix('.safetensors')}')\""
+    )
 
 
 @dataclass
@@ -161,6 +173,9 @@ def resolve_safetensors(path: str | os.PathLike) -> SafetensorsFiles:
         if (path / SAFETENSORS_SINGLE).exists():
             return SafetensorsFiles([path / SAFETENSORS_SINGLE], None, path)
         found = sorted(path.glob("*.safetensors"))
+        pickles = sorted(f for f in path.iterdir() if f.suffix in PICKLE_SUFFIXES and f.is_file())
+        if not found and pickles:
+            raise pickle_refusal(pickles[0])
         if not found:
             raise CheckpointError(f"{path} holds no {SAFETENSORS_INDEX}, {SAFETENSORS_SINGLE} or *.safetensors file")
         return SafetensorsFiles(found, None, path)
@@ -181,7 +196,24 @@ def resolve_safetensors(path: str | os.PathLike) -> SafetensorsFiles:
         return SafetensorsFiles(files, mapped, path.parent)
     if path.suffix == ".safetensors":
         return SafetensorsFiles([path], None, path.parent)
+    if path.suffix in PICKLE_SUFFIXES:
+        raise pickle_refusal(path)
     raise CheckpointError(f"{path}: expected a .safetensors file, a *.index.json shard index or a folder")
+
+
+def checkpoint_digest(path: str | os.PathLike) -> str:
+    """``sha256:<hex>`` over a checkpoint's safetensors files (each file's name and bytes, in
+    sorted order) and its ``config.json`` when there is one: what a run records to say which
+    weights it started from."""
+    found = resolve_safetensors(path)
+    digest = hashlib.sha256()
+    config = found.folder / "config.json"
+    for f in [*found.files, *([config] if config.is_file() else [])]:
+        digest.update(f.name.encode() + b"\0")
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(chunk)
+    return "sha256:" + digest.hexdigest()
 
 
 def write_sharded(tensors: dict[str, Tensor], folder: str | os.PathLike, max_shard_bytes: int | None = None,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 from rich.console import Console
@@ -30,6 +30,8 @@ def build(
     variant: str = typer.Option("moss", "--variant", help="moss | single_stream | base"),
     no_future_prediction: bool = typer.Option(False, "--no-future-prediction"),
     weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
+    expert_override: Optional[List[str]] = typer.Option(
+        None, "--expert-override", help="expert config field KEY=VALUE (TOML value), e.g. mask_vl_padding=false; repeatable"),
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
 ) -> None:
@@ -39,12 +41,16 @@ def build(
     from moss_core.builder import build_from_config, build_policy, make_config
     from moss_core.report import model_table
 
+    from moss_core.recipe.schema import parse_override
+
     with handled():
-        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
+        overrides = dict(parse_override(o) for o in expert_override or []) or None
+        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
+                             expert_overrides=None if weights is not None else overrides)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
                 model = build_policy(embodiment, modalities, expert, size, backbone, variant,
-                                     not no_future_prediction, weights=weights)
+                                     not no_future_prediction, expert_overrides=overrides, weights=weights)
             elif out is not None:
                 model = build_from_config(config)
             else:  # nothing needs real memory: count on the meta device

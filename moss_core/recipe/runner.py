@@ -71,14 +71,16 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     from moss_core.registry import REGISTRY
 
     root = Path(data)
-    emb = resolve_embodiment(recipe.embodiment)
     modalities = [] if recipe.variant == "base" else list(recipe.modalities)
     for m in modalities:
         REGISTRY.get("modalities", m)  # unknown modality: registry error with the known ones
     info_path = root / "meta/info.json"
     if not info_path.exists():
         raise DatasetError(f"{root} is not a LeRobot dataset: meta/info.json is missing")
-    features = json.loads(info_path.read_text())["features"]  # keys and shapes checked before loading
+    info = json.loads(info_path.read_text())
+    features = info["features"]  # keys and shapes checked before loading
+    recipe.embodiment = embodiment_for_data(recipe.embodiment, info.get("robot_type"), root)
+    emb = resolve_embodiment(recipe.embodiment)
     use_env = recipe.backbone == "lowdim" and ENV_KEY in features
     images = []
     if recipe.backbone == "image":
@@ -104,7 +106,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         embodiment=recipe.embodiment, modalities=modalities, expert=recipe.expert, size=recipe.size,
         backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
-        expert_overrides=dict(recipe.expert_overrides) or None,
+        expert_overrides=dict(recipe.expert_overrides) or None, weights=recipe.weights or None,
     )
     if recipe.init_from:
         load_init(model, recipe.init_from)
@@ -113,6 +115,29 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),
                               images=images, use_env=use_env)
     return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys)
+
+
+def embodiment_for_data(embodiment: str, robot_type: str | None, root: Path) -> str:
+    """The recipe's embodiment, or with ``embodiment=""`` the dataset's ``robot_type`` when an
+    embodiment is registered under that name.  An explicit one wins; a warning names both when
+    they differ."""
+    import warnings
+
+    from moss_core.registry import REGISTRY
+
+    if embodiment:
+        if robot_type and robot_type != embodiment:
+            warnings.warn(f"embodiment '{embodiment}' (recipe) differs from the dataset's robot_type '{robot_type}' "
+                          f"({root}); using '{embodiment}'", stacklevel=3)
+        return embodiment
+    known = REGISTRY.names("embodiments")
+    if not robot_type:
+        raise RecipeError(f"embodiment is unset and dataset {root} names no robot_type; set embodiment= to one of "
+                          f"{', '.join(known)} or a TOML path")
+    if robot_type not in known:
+        raise RecipeError(f"embodiment is unset and dataset {root} has robot_type '{robot_type}', which is no registered "
+                          f"embodiment; set embodiment= to one of {', '.join(known)} or a TOML path")
+    return robot_type
 
 
 def load_init(model: torch.nn.Module, path: str | Path) -> list[str]:
@@ -190,6 +215,7 @@ def _run_config(prep: Prepared, step: int, stage: str) -> dict[str, Any]:
                  "num_episodes": len(prep.dataset.episodes), "fps": prep.dataset.fps,
                  "robot_type": prep.dataset.robot_type},
         "train": {"step": step, "stage": stage},
+        "weights": getattr(prep.model, "weights_source", None),  # {"path", "sha256"} of a released checkpoint
     }
 
 

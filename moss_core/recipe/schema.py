@@ -63,7 +63,7 @@ class Recipe:
     expert: str = "gr00t_n15"
     size: str = "small"
     backbone: str = "lowdim"
-    embodiment: str = "robosuite_panda"
+    embodiment: str = ""  # "" = from the data: the dataset's robot_type, when registered under that name
     modalities: list[str] = field(default_factory=lambda: ["tactile", "torque"])
     variant: str = "moss"
     future_prediction: bool = True
@@ -80,6 +80,7 @@ class Recipe:
     checkpoint_every: int = 1000
     log_every: int = 10
     init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
+    weights: str = ""  # a released expert checkpoint (file, shards, folder): as `moss build --weights`
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     cpu_threads: int = 0  # torch intra-op threads on CPU; 0 keeps torch's default
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -128,6 +129,9 @@ class Recipe:
                 raise RecipeError(f"{s}: steps and warmup must be >= 0 and lr > 0, got {st}")
         if not 0.0 <= self.modality_dropout < 1.0:
             raise RecipeError(f"modality_dropout must be in [0, 1), got {self.modality_dropout}")
+        if self.weights and self.init_from:
+            raise RecipeError("weights and init_from both set; choose one: weights= a released expert checkpoint, "
+                              "init_from= a moss run")
         if self.variant == "base" and self.modalities:
             self.modalities = []  # the base policy has no streams; the list is ignored
         if self.variant != "base" and not self.modalities:

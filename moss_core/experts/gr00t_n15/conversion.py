@@ -35,6 +35,7 @@ from typing import Any
 from safetensors import safe_open
 from torch import Tensor, nn
 
+from moss_core.experts.base import apply_overrides
 from moss_core.experts.gr00t_n15.config import GR00TConfig
 from moss_core.io import CheckpointError, atomic_write_json, resolve_safetensors, write_sharded
 
@@ -72,6 +73,7 @@ class LoadReport:
     loaded: int = 0
     skipped: list[str] = field(default_factory=list)  # keys not read (backbone.* etc.)
     dtype: str = ""
+    config_layout: str = ""  # config.json's layout: "isaac-gr00t", "lerobot", "flat" ("" without one)
 
     @property
     def skipped_groups(self) -> dict[str, int]:
@@ -82,7 +84,8 @@ class LoadReport:
         groups = ", ".join(f"{g} ({n})" for g, n in sorted(self.skipped_groups.items())) or "none"
         return (
             f"gr00t_n15 checkpoint: {self.loaded} action-head tensors ({self.dtype}) from {len(self.files)} file(s), "
-            f"key prefix '{self.prefix}{HEAD}', config from {self.config_source}; skipped {len(self.skipped)}: {groups}"
+            f"key prefix '{self.prefix}{HEAD}', config from {self.config_source}"
+            f"{f' ({self.config_layout} layout)' if self.config_layout else ''}; skipped {len(self.skipped)}: {groups}"
         )
 
 
@@ -95,13 +98,54 @@ def _head_key(key: str) -> tuple[str, str] | None:
     return key[:i], key[i + len(HEAD):]
 
 
-def read_action_head_cfg(folder: Path) -> dict | None:
-    """config.json's ``action_head_cfg`` (Isaac-GR00T layout), or None when absent."""
+#: top-level keys that mark config.json as a flat action-head config
+FLAT_MARKERS = ("diffusion_model_cfg", "action_horizon", "backbone_embedding_dim", "input_embedding_dim")
+#: LeRobot's GR00T policy config field -> action_head_cfg field (LeRobot pads state/action to max dims)
+LEROBOT_FIELDS = {"chunk_size": "action_horizon", "max_state_dim": "max_state_dim", "max_action_dim": "action_dim"}
+
+
+def read_action_head_cfg(folder: Path) -> tuple[dict, str] | None:
+    """config.json's action-head config -> (action_head_cfg dict, layout name), None when absent.
+
+    Layouts read: Isaac-GR00T's nested ``action_head_cfg`` ("isaac-gr00t"); LeRobot's GR00T
+    policy config (``"type": "groot"``; its ``chunk_size`` / ``max_state_dim`` /
+    ``max_action_dim``, with any nested ``action_head_cfg`` under them: "lerobot"); a flat
+    action-head config at the top level ("flat").  A config.json in none of these is an error
+    naming its top-level keys: it is never ignored."""
     p = Path(folder) / "config.json"
     if not p.exists():
         return None
-    cfg = json.loads(p.read_text())
-    return cfg.get("action_head_cfg")
+    try:
+        cfg = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{p} is not valid JSON: {exc}") from None
+    if not isinstance(cfg, dict):
+        raise CheckpointError(f"{p} holds a {type(cfg).__name__}, expected a JSON object")
+    nested = cfg.get("action_head_cfg")
+    if nested is not None and not isinstance(nested, dict):
+        raise CheckpointError(f"{p}: action_head_cfg is a {type(nested).__name__}, expected an object")
+    if cfg.get("type") == "groot":  # LeRobot's GrootConfig
+        head = dict(nested or {})
+        head.update({theirs: cfg[ours] for ours, theirs in LEROBOT_FIELDS.items() if cfg.get(ours) is not None})
+        return head, "lerobot"
+    if nested is not None:
+        return nested, "isaac-gr00t"
+    if any(k in cfg for k in FLAT_MARKERS):
+        return cfg, "flat"
+    raise CheckpointError(
+        f"{p} is not a GR00T N1.5 config: no action_head_cfg, no LeRobot \"type\": \"groot\", no flat action-head "
+        f"fields ({', '.join(FLAT_MARKERS)}); top-level keys: {', '.join(sorted(cfg)) or 'none'}"
+    )
+
+
+def head_splits(width: int) -> list[str]:
+    """Every heads x head_dim split of ``width`` (head_dim >= 4), for error messages."""
+    return [f"{width // d}x{d}" for d in range(4, width + 1) if width % d == 0]
+
+
+def _head_dim_from(section: dict) -> int | None:
+    """attention_head_dim of a diffusion_model_cfg / vl_self_attention_cfg section (None if absent)."""
+    return section.get("attention_head_dim")
 
 
 def config_from_action_head_cfg(cfg: dict, base: GR00TConfig) -> GR00TConfig:
@@ -151,12 +195,15 @@ def config_to_action_head_cfg(c: GR00TConfig) -> dict:
 
 
 def infer_config(
-    shapes: dict[str, tuple[int, ...]], head_dim: int = 48, vl_head_dim: int = 64, base: GR00TConfig | None = None
+    shapes: dict[str, tuple[int, ...]], head_dim: int | None = None, vl_head_dim: int | None = None,
+    base: GR00TConfig | None = None,
 ) -> GR00TConfig:
     """Shapes of the action-head tensors (keys without ``action_head.``) -> config.
 
-    Needs head_dim / vl_head_dim to split widths into heads (not visible in shapes);
-    horizon, steps and noise parameters come from ``base`` (default: the released head)."""
+    Head counts are not visible in shapes: head_dim / vl_head_dim split the widths.  When
+    one is None, only the released widths (DiT 1536 = 32 x 48, vl 2048 = 32 x 64) take the
+    released split; any other width is an error naming the candidate splits (never a guess).
+    Horizon, steps and noise parameters come from ``base`` (default: the released head)."""
     base = base or GR00TConfig()  # the released head
 
     def shape(key: str) -> tuple[int, ...]:
@@ -174,8 +221,6 @@ def infer_config(
     cond_dim = shape("model.transformer_blocks.0.attn1.to_k.weight")[1]
     values = dict(
         num_layers=count(r"model\.transformer_blocks\.(\d+)\."),
-        num_heads=D // head_dim,
-        head_dim=head_dim,
         cond_dim=cond_dim,
         hidden_size=hidden,
         state_dim=state_dim,
@@ -185,24 +230,43 @@ def infer_config(
         add_pos_embed="position_embedding.weight" in shapes,
         use_vlln=use_vlln,
     )
-    if D % head_dim:
-        raise CheckpointError(f"DiT width {D} is not a multiple of head_dim {head_dim}; pass head_dim=")
+    head_dim = _split(D, head_dim, base.width, base.head_dim, "DiT width (action_head.model.transformer_blocks.0."
+                      "attn1.to_q.weight rows)", "diffusion_model_cfg.attention_head_dim", "head_dim")
+    values.update(num_heads=D // head_dim, head_dim=head_dim)
     if values["add_pos_embed"]:
         values["max_seq_len"] = shapes["position_embedding.weight"][0]
     if use_vlln:
-        if cond_dim % vl_head_dim:
-            raise CheckpointError(f"vl width {cond_dim} is not a multiple of vl_head_dim {vl_head_dim}; pass vl_head_dim=")
+        vl_head_dim = _split(cond_dim, vl_head_dim, base.vl_heads * base.vl_head_dim, base.vl_head_dim,
+                             "vl_self_attention width (backbone_embedding_dim)", "vl_self_attention_cfg.attention_head_dim",
+                             "vl_head_dim")
         values.update(vl_layers=count(r"vl_self_attention\.transformer_blocks\.(\d+)\."), vl_heads=cond_dim // vl_head_dim,
                       vl_head_dim=vl_head_dim)
     return dataclasses.replace(base, **values)
+
+
+def _split(width: int, head_dim: int | None, released_width: int, released_head_dim: int, what: str,
+           config_field: str, argument: str) -> int:
+    """The head_dim to split ``width`` with: the given one (checked), the released one at the
+    released width, else an error listing the candidate splits."""
+    if head_dim is None:
+        if width != released_width:
+            raise CheckpointError(
+                f"gr00t_n15: {what} {width} splits into heads ambiguously (heads x head_dim: "
+                f"{', '.join(head_splits(width))}); give action_head_cfg.{config_field} in config.json or {argument}="
+            )
+        head_dim = released_head_dim
+    if head_dim < 1 or width % head_dim:
+        raise CheckpointError(f"gr00t_n15: {what} {width} is not a multiple of {argument} {head_dim}; "
+                              f"candidates (heads x head_dim): {', '.join(head_splits(width))}")
+    return head_dim
 
 
 def read_action_head(
     path: str | os.PathLike,
     state_shapes: Callable[[GR00TConfig], dict[str, tuple[int, ...]]],
     config: GR00TConfig | None = None,
-    head_dim: int = 48,
-    vl_head_dim: int = 64,
+    head_dim: int | None = None,
+    vl_head_dim: int | None = None,
     **overrides: Any,
 ) -> tuple[GR00TConfig, dict[str, Tensor], LoadReport]:
     """Read a GR00T N1.5 checkpoint's action head.
@@ -211,8 +275,10 @@ def read_action_head(
     state_shapes: config -> every state-dict key the expert has and its shape
                   (``GR00T_N15.state_shapes``)
     config:    use this config instead of config.json / shape inference
-    head_dim, vl_head_dim: head widths used when heads must be inferred from shapes
-    overrides: GR00TConfig fields to set on top (e.g. horizon=16, dropout=0.0)
+    head_dim, vl_head_dim: head widths used when heads must be inferred from shapes (None:
+                  config.json's, else the released split at the released widths, else an error)
+    overrides: GR00TConfig fields to set on top (e.g. horizon=16, mask_vl_padding=False);
+               unknown fields are an error naming them
     returns:   (config, state_dict with ``action_head.`` and its prefix removed, report)
     raises CheckpointError naming missing tensors, or a tensor whose shape does not match.
     """
@@ -244,20 +310,22 @@ def read_action_head(
         with safe_open(str(key_file[k]), framework="pt") as sf:
             shapes[short] = tuple(sf.get_slice(k).get_shape())
 
+    found_cfg = None
     if config is not None:
         cfg, source = config, "given"
     else:
-        ah = read_action_head_cfg(folder)
+        found_cfg = read_action_head_cfg(folder)
+        ah = found_cfg[0] if found_cfg is not None else None
         if ah is not None:  # head widths from the config, so inference splits heads as it says
-            head_dim = (ah.get("diffusion_model_cfg") or {}).get("attention_head_dim", head_dim)
-            vl_head_dim = (ah.get("vl_self_attention_cfg") or {}).get("attention_head_dim", vl_head_dim)
+            head_dim = head_dim or _head_dim_from(ah.get("diffusion_model_cfg") or {})
+            vl_head_dim = vl_head_dim or _head_dim_from(ah.get("vl_self_attention_cfg") or {})
         inferred = infer_config(shapes, head_dim, vl_head_dim)
         if ah is not None:
             cfg, source = config_from_action_head_cfg(ah, inferred), "config.json"
         else:
             cfg, source = inferred, "shapes"
     if overrides:
-        cfg = dataclasses.replace(cfg, **overrides)
+        cfg = apply_overrides(cfg, overrides, "gr00t_n15")
 
     expected = state_shapes(cfg)
     missing = sorted(set(expected) - set(shapes))
@@ -284,7 +352,7 @@ def read_action_head(
     dtypes = sorted({str(t.dtype).removeprefix("torch.") for t in state.values()})
     report = LoadReport(
         files=[str(f) for f in files], prefix=prefixes.pop(), config_source=source, loaded=len(state),
-        skipped=sorted(skipped), dtype="/".join(dtypes),
+        skipped=sorted(skipped), dtype="/".join(dtypes), config_layout=found_cfg[1] if found_cfg else "",
     )
     return cfg, state, report
 

@@ -354,13 +354,15 @@ class GR00T_N15(ActionExpert):
     def from_checkpoint(cls, path, dtype: torch.dtype | None = torch.float32,
                         **kwargs: Any) -> tuple["GR00T_N15", conversion.LoadReport]:
         """Build from an Isaac-GR00T / LeRobot N1.5 checkpoint (file, shard index or folder),
-        in ``dtype`` (None: the checkpoint's dtype)."""
+        in ``dtype`` (None: the checkpoint's dtype), in eval mode (dropout off: ready for
+        inference; training calls ``.train()``).  ``kwargs``: ``read_action_head``'s (config,
+        head_dim, vl_head_dim, GR00TConfig field overrides such as mask_vl_padding=False)."""
         cfg, state, report = cls.read_checkpoint(path, **kwargs)
         with torch.device("meta"):
             expert = cls(cfg)
         expert = expert.to_empty(device="cpu").to(dtype or next(iter(state.values())).dtype)
         conversion.load_into(expert, state)
-        return expert, report
+        return expert.eval(), report
 
     def save_checkpoint(self, folder, max_shard_bytes: int | None = None, prefix: str = conversion.HEAD) -> list:
         """Write the released layout (``conversion.save_action_head``) -> the written paths."""

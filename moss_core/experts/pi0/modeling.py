@@ -233,7 +233,8 @@ class PI0(ActionExpert):
     def from_checkpoint(cls, path, *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
                         head_dim: int | None = None, **overrides: Any) -> tuple["PI0", conversion.LoadReport]:
         """Build from a LeRobot pi0 checkpoint (file, shard index or folder) -> (expert, report).
-        ``overrides`` are PI0Config fields (horizon=, num_inference_steps=, ...)."""
+        ``overrides`` are PI0Config fields (horizon=, num_inference_steps=, ...).  Returned in
+        eval mode (ready for inference; training calls ``.train()``)."""
         config, tensors, report = conversion.read_pi0(path, cls.parameter_shapes, head_dim=head_dim, **overrides)
         with torch.device("meta"):
             expert = cls(config)
@@ -241,7 +242,7 @@ class PI0(ActionExpert):
         with torch.no_grad():
             for name, param in expert.named_parameters():
                 param.copy_(tensors[name])
-        return expert, report
+        return expert.eval(), report
 
     def save_checkpoint(self, folder, *, layout: str = conversion.DEFAULT_LAYOUT,
                         max_shard_bytes: int | None = None):
