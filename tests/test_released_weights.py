@@ -6,10 +6,13 @@ they cannot read with one line, and export writes the expert back in its own lay
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
+import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -63,8 +66,8 @@ def expert_tensors(state: dict) -> dict:
 
 def assert_same(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    for k, v in a.items():
+        assert torch.equal(v, b[k]), k
 
 
 # -- item 1 / 5: train from a released checkpoint ------------------------------------------------
@@ -77,7 +80,7 @@ def test_train_from_released_gr00t_stage1_keeps_expert_bit_identical(gr00t_ckpt,
     ])
     assert res.exit_code == 0, res.output
     run = json.loads((out / "run.json").read_text())
-    assert run["weights"]["path"] == str(__import__("pathlib").Path(gr00t_ckpt).resolve())
+    assert run["weights"]["path"] == str(Path(gr00t_ckpt).resolve())
     assert run["weights"]["sha256"] == checkpoint_digest(gr00t_ckpt)
     assert run["weights"]["layout"] == {"prefix": LEROBOT + "action_head."}
     assert run["recipe"]["embodiment"] == "robosuite_panda"  # from the dataset's robot_type
@@ -193,11 +196,12 @@ def bad_checkpoints(weights, tmp_path):
 def test_bad_checkpoints_fail_in_one_line_with_exit_2(weights, dataset, tmp_path):
     for what, (path, pattern) in bad_checkpoints(weights, tmp_path).items():
         r = subprocess.run([sys.executable, "-m", "moss_core.cli", "build", "--embodiment", "robosuite_panda",
-                            "--modalities", "torque", "--weights", path], capture_output=True, text=True, timeout=300)
+                            "--modalities", "torque", "--weights", path], capture_output=True, text=True, timeout=300,
+                           check=False)
         assert r.returncode == 2, (what, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), (what, r.stderr)
-        assert __import__("re").search(pattern, lines[0]), (what, lines[0])
+        assert re.search(pattern, lines[0]), (what, lines[0])
     res = CliRunner().invoke(app, ["train", "sim_gr00t_small", "--data", str(dataset), "--out", str(tmp_path / "r"),
                                    f"weights={bad_checkpoints(weights, tmp_path / 'again')['missing tensor'][0]}"])
     assert res.exit_code == 2 and "to_v.bias" in res.output and not (tmp_path / "r").exists()
@@ -225,3 +229,21 @@ def test_embodiment_follows_robot_type_and_an_explicit_one_warns(dataset):
         assert embodiment_for_data("franka", "franka", dataset) == "franka"
     with pytest.raises(RecipeError, match="robot_type 'koch'.*no registered embodiment.*robosuite_panda"):
         embodiment_for_data("", "koch", dataset)
+
+
+def test_pi0_ambiguous_kv_split_is_refused(tmp_path):
+    from moss_core.experts.pi0.config import GemmaConfig
+
+    torch.manual_seed(0)
+    small = PI0.from_size("small")
+    split = dict(depth=1, mlp_dim=32, num_heads=2, num_kv_heads=2, head_dim=256)  # two kv heads of 256
+    expert = PI0(dataclasses.replace(small.config, prefix=GemmaConfig(width=64, **split),
+                                     expert=GemmaConfig(width=48, **split)))
+    expert.save_checkpoint(tmp_path / "ckpt")
+    config = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    del config["moss_gemma"]  # what the shapes alone say: k_proj has 512 rows
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match=r"k_proj rows 512 split ambiguously .*1x512 or 2x256"):
+        PI0.from_checkpoint(tmp_path / "ckpt")
+    again, _ = PI0.from_checkpoint(tmp_path / "ckpt", head_dim=256)
+    assert again.config.expert.num_kv_heads == 2

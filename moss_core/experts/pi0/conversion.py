@@ -164,8 +164,14 @@ def _gemma_from_shapes(t: _Tensors, base: str, head_dim: int | None, what: str) 
     k_rows, _ = t.shape(attn + "k_proj.weight")
     mlp_dim = t.shape(base + "layers.0.mlp.gate_proj.weight")[0]
     if head_dim is None:
-        # Gemma's head_dim is 256; a smaller k_proj means one kv head of k_rows.
-        head_dim = 256 if (q_rows % 256 == 0 and k_rows % 256 == 0) else k_rows
+        # pi0's Gemmas attend with one kv head (multi-query): head_dim = k_proj rows, which for the
+        # released variants is Gemma's 256.  k_proj rows above 256 that 256 divides could also be
+        # several kv heads of 256: refused rather than guessed.
+        if k_rows > 256 and k_rows % 256 == 0:
+            raise CheckpointError(
+                f"pi0 {what}: k_proj rows {k_rows} split ambiguously into kv heads (1x{k_rows} or "
+                f"{k_rows // 256}x256); give paligemma_variant / action_expert_variant in config.json or head_dim=")
+        head_dim = k_rows
     if q_rows % head_dim or k_rows % head_dim:
         raise CheckpointError(
             f"{what}: q_proj rows {q_rows} / k_proj rows {k_rows} are not multiples of head_dim {head_dim}; pass head_dim=")
@@ -179,8 +185,8 @@ def infer_config(t: _Tensors, layout: str, *, head_dim: int | None = None, **ove
     Gemma dimensions: config.json ``moss_gemma`` (written by ``save_pi0``, ``PI0.save_checkpoint``), else its
     ``paligemma_variant`` / ``action_expert_variant`` (gemma_2b, gemma_300m), else shapes:
     depth = 1 + largest layer index, width from q_proj columns, mlp from gate_proj rows,
-    heads = q_proj rows / head_dim, kv heads = k_proj rows / head_dim with head_dim 256
-    (Gemma) when it divides, else k_proj rows (one kv head); ``head_dim=`` overrides.
+    one kv head (multi-query, as every pi0 Gemma): head_dim = k_proj rows, heads = q_proj rows /
+    head_dim; k_proj rows above 256 that 256 divides are ambiguous and refused; ``head_dim=`` overrides.
     state/action widths from state_proj / action_in_proj; horizon from config.json
     ``chunk_size``, else pi0's 50 (``horizon=`` overrides).
     """
