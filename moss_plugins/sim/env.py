@@ -12,7 +12,8 @@ Observation (a ``spaces.Dict``; all float32 unless noted):
     observation.images.agentview   [h, w, 3] uint8, only with ``render=True``
 Action: [7] in [-1, 1]: OSC_POSE delta (dx dy dz droll dpitch dyaw, scaled to 3 cm / 0.2 rad)
         and the gripper (sign: +1 closes, -1 opens, 0 holds).
-info: "success" bool, "failure" str (see tasks.FAILURES), "hidden" dict, "task" str.
+info: "success" bool, "failure" str (see tasks.FAILURES), "hidden" dict, "task" str,
+      "progress" {phase: bool} (tasks.Task.phases, latched: how far the episode got).
 """
 
 from __future__ import annotations
@@ -120,7 +121,7 @@ class MossSimEnv(gym.Env):
 
     def _info(self, status) -> dict:
         return {"success": bool(status.success), "failure": status.failure, "hidden": dict(self.task.hidden),
-                "task": self.instruction, "is_success": bool(status.success)}
+                "task": self.instruction, "is_success": bool(status.success), "progress": dict(self.task.progress)}
 
     # -- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -130,6 +131,7 @@ class MossSimEnv(gym.Env):
         for adapter in self.sensors.values():
             adapter.reset()  # also drops what the reset's settling substeps accumulated
         self._t = 0
+        self.task.reset_progress()
         return self._observe(rs_obs), self._info(self.task.status(self.sim_env))
 
     def step(self, action):
@@ -137,6 +139,7 @@ class MossSimEnv(gym.Env):
         rs_obs, _, _, _ = self.sim_env.step(action)
         self._t += 1
         self.task.step_update(self.sim_env)
+        self.task.update_progress(self.sim_env)
         status = self.task.status(self.sim_env)
         truncated = self._t >= self.horizon and not status.done
         if truncated:

@@ -29,6 +29,14 @@ ENV_STATE_DIM = 10  # object position (3), object quaternion xyzw (4), eef minus
 FAILURES = ("", "dropped", "broken", "wrong_side", "timeout", "marks_left", "too_much_force")
 
 
+def failure_kind(task: Task | type[Task], failure: str) -> str:
+    """"" on success, else "execution" or "decision" (``task.decision_failures``; everything
+    else, ``timeout`` included, is an execution failure)."""
+    if not failure:
+        return ""
+    return "decision" if failure in task.decision_failures else "execution"
+
+
 @dataclass
 class Status:
     success: bool = False
@@ -43,11 +51,22 @@ class Task:
     instruction: str = ""
     horizon: int = 100
     hidden_names: tuple[str, ...] = ()
+    # Per-phase progress: the phases an episode passes through, in order; each latches once reached
+    # (so a timeout says where it stalled).
+    phases: tuple[str, ...] = ()
+    # The failure reasons a wrong guess of the hidden value produces (what the blind expert fails
+    # by); every other failure, ``timeout`` in every task, is an execution failure.
+    decision_failures: frozenset[str] = frozenset()
 
     def __init__(self) -> None:
         self.rng = np.random.default_rng(0)
         self.hidden: dict[str, float] = {}
         self.object_body_id = -1
+        self.progress: dict[str, bool] = {p: False for p in self.phases}
+
+    @classmethod
+    def execution_failures(cls) -> frozenset[str]:
+        return frozenset(f for f in FAILURES if f and f not in cls.decision_failures)
 
     # hooks called by MossTableEnv
     def build_objects(self, env) -> list:
@@ -67,6 +86,22 @@ class Task:
 
     def status(self, env) -> Status:
         raise NotImplementedError
+
+    def reset_progress(self) -> None:
+        self.progress = {p: False for p in self.phases}
+
+    def phases_now(self, env) -> dict[str, bool]:
+        """Which phases hold at this control step (the env latches them into ``progress``)."""
+        return {}
+
+    def update_progress(self, env) -> None:
+        """Called after every control step: latch the phases reached so far."""
+        for p, now in self.phases_now(env).items():
+            self.progress[p] = self.progress[p] or bool(now)
+
+    def stalled_at(self) -> str:
+        """The first phase not reached ("" when all were): where a failed episode stopped."""
+        return next((p for p in self.phases if not self.progress.get(p)), "")
 
     # visible features
     def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
@@ -108,6 +143,11 @@ class Task:
             # a geom compiled at its body's frame is flagged "same frame" and its offset ignored
             m._model.geom_sameframe[gid] = 0  # mjSAMEFRAME_NONE
 
+    def _pads_touch(self, env, obj_geoms: set[int], min_n: float = 0.2) -> bool:
+        """Both finger pads press on the object with at least ``min_n`` (N)."""
+        pads = [env.sim.model.geom_name2id(f"gripper0_right_finger{i}_pad_collision") for i in (1, 2)]
+        return all(np.linalg.norm(env.contact_force({p}, obj_geoms)) >= min_n for p in pads)
+
     def _reset_gripper(self, env) -> None:
         env.robot.gripper["right"].current_action = np.zeros(2)  # robosuite keeps it across soft resets
 
@@ -128,6 +168,9 @@ class SortByWeight(Task):
     HALF = 0.022
     ZONE_Y = 0.13  # |y| of the zone centres
     ZONE_RADIUS = 0.06
+    phases = ("reached", "grasped", "lifted", "placed")
+    decision_failures = frozenset({"wrong_side"})
+    LIFTED = 0.03  # m above its resting height
 
     def build_objects(self, env):
         self.block = BoxObject(name="block", size=[self.HALF] * 3, rgba=[0.8, 0.2, 0.2, 1.0], density=1000.0,
@@ -170,6 +213,16 @@ class SortByWeight(Task):
         if np.linalg.norm(pos[:2] - [START_X, 0.0]) > 0.06:  # left the start area but landed in no zone
             return Status(failure="dropped", done=True)
         return Status()
+
+    def phases_now(self, env):
+        pos, _ = self.object_pose(env)
+        rel = env.eef_pos - pos
+        grasped = self._pads_touch(env, self.block_geoms)
+        rest_z = TABLE_TOP_Z + self.HALF
+        in_zone = any(np.linalg.norm(pos[:2] - [START_X, self.target_y(h)]) < self.ZONE_RADIUS for h in (False, True))
+        return {"reached": bool(np.linalg.norm(rel[:2]) < 0.01 and abs(rel[2]) < 0.015), "grasped": grasped,
+                "lifted": bool(grasped and pos[2] > rest_z + self.LIFTED),
+                "placed": bool(in_zone and pos[2] < rest_z + 0.005)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -226,6 +279,10 @@ class FragileGrasp(Task):
     BREAK_N = 8.0
     DISH_XY = np.array([START_X, 0.1])
     DISH_RADIUS = 0.06
+    phases = ("reached", "closed", "lifted")
+    # squeezing to the other size's grip cracks a large egg or lets a small one slip
+    decision_failures = frozenset({"broken", "dropped"})
+    LIFTED = 0.03  # m above its resting height
 
     def build_objects(self, env):
         self.egg = MujocoXMLObject(str(_egg_xml(self.NOMINAL, self.SIZES[1][1], self.LENGTH_RATIO)), name="egg", joints=[dict(type="free", damping="0.0005")],
@@ -278,6 +335,14 @@ class FragileGrasp(Task):
             return Status(failure="dropped", done=True)
         return Status()
 
+    def phases_now(self, env):
+        pos, _ = self.object_pose(env)
+        rel = env.eef_pos - pos
+        closed = self._pads_touch(env, self.egg_geoms)
+        rest_z = TABLE_TOP_Z + self.NOMINAL  # the body rests at one height whatever w
+        return {"reached": bool(np.linalg.norm(rel[:2]) < 0.01 and abs(rel[2]) < 0.015), "closed": closed,
+                "lifted": bool(closed and pos[2] > rest_z + self.LIFTED)}
+
 
 # ----------------------------------------------------------------------------------------------
 class BoardWipe(Task):
@@ -298,6 +363,8 @@ class BoardWipe(Task):
     MARKS_Y = np.linspace(-0.1, 0.1, 5)
     MARK_RADIUS = 0.02
     MIN_N, MAX_N = 3.0, 40.0  # control-step mean contact force (N)
+    phases = ("reached", "touched", "wiped")  # wiped: at least one mark (all of them is success)
+    decision_failures = frozenset({"too_much_force", "marks_left"})
     SUSTAIN = 3  # control steps above MAX_N that fail the episode (a touch-down spike is tolerated)
     # compliant in z only (robosuite's default kp): with kp=1500 the task-space inertia makes the
     # arm ~6e4 N/m stiff in z, so a 1 mm press error would already exceed MAX_N; stiff in x, y so
@@ -338,6 +405,7 @@ class BoardWipe(Task):
         self.too_much = False
         self._force_sum, self._substeps = 0.0, 0
         self._over = 0
+        self._last_force = 0.0
         self._reset_gripper(env)
         env.sim.forward()
 
@@ -359,6 +427,7 @@ class BoardWipe(Task):
         f = self._force_sum / max(self._substeps, 1)
         self._force_sum, self._substeps = 0.0, 0
         self.peak_force = max(self.peak_force, f)
+        self._last_force = f
         self._over = self._over + 1 if f > self.MAX_N else 0
         if self._over >= self.SUSTAIN:  # pressing too hard, not the touch-down transient
             self.too_much = True
@@ -374,6 +443,14 @@ class BoardWipe(Task):
         if env.eef_pos[1] > self.MARKS_Y[-1] + 0.03:  # swept past the last mark without wiping them all
             return Status(failure="marks_left", done=True)
         return Status()
+
+    def phases_now(self, env):
+        # above the board, before the first mark, lower than the clearance height of the highest board
+        eef = env.eef_pos
+        over_start = abs(eef[0] - START_X) < 0.02 and eef[1] < self.MARKS_Y[0]
+        low = eef[2] < TABLE_TOP_Z + self.HEIGHTS[1] + 0.03
+        return {"reached": bool(over_start and low), "touched": self._last_force >= self.MIN_N,
+                "wiped": bool(self.wiped.any())}
 
 
 TASKS: dict[str, type[Task]] = {t.name: t for t in (SortByWeight, FragileGrasp, BoardWipe)}
