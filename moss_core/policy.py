@@ -35,8 +35,14 @@ class PolicyOutput:
 
 
 class MossPolicy:
+    NOISE_MODES = ("call", "episode")
+
     def __init__(self, model: torch.nn.Module, normalizer: Normalizer, device: str | torch.device = "cpu",
-                 num_steps: int | None = None, seed: int = 0, capture: bool = False, source: Path | None = None):
+                 num_steps: int | None = None, seed: int = 0, capture: bool = False, source: Path | None = None,
+                 noise: str = "call"):
+        if noise not in self.NOISE_MODES:
+            raise ValueError(f"noise must be one of {', '.join(self.NOISE_MODES)}, got {noise!r}")
+        self.noise = noise
         self.model = model.to(device).eval()
         self.normalizer = normalizer
         self.device = torch.device(device)
@@ -66,10 +72,21 @@ class MossPolicy:
         seed = int(config.get("recipe", {}).get("seed", 0))
         return cls(model, Normalizer.from_dict(config["processor"]), device=device, seed=seed, source=ck, **kwargs)
 
-    def reset(self) -> None:
-        """Start of an episode: forget the past windows, restart the sampling noise."""
+    def reset(self, seed: int | None = None) -> None:
+        """Start of an episode: forget the past windows, restart the sampling noise.
+
+        ``seed`` (e.g. the episode's env seed) gives each episode its own noise stream, drawn
+        from (policy seed, seed); without it every episode restarts the policy seed's stream.
+        With ``noise="episode"`` every re-plan of the episode starts the flow from the *same*
+        noise x_0 (eps ~ N(0, I)): the sampled chunk is then a deterministic function of the
+        observation, so where the demonstrations are multimodal (a guess of a hidden value:
+        left or right) successive re-plans keep to one mode instead of re-drawing it each chunk."""
         self._past: dict[str, deque[np.ndarray]] = {m: deque(maxlen=self.horizon) for m in self.modalities}
-        self._generator.manual_seed(self.seed)
+        if seed is None:
+            self._episode_seed = int(self.seed)
+        else:
+            self._episode_seed = int(np.random.SeedSequence([int(self.seed), int(seed)]).generate_state(1)[0])
+        self._generator.manual_seed(self._episode_seed)
 
     # -- one control step ----------------------------------------------------------------------
     def _window(self, m: str, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,6 +137,8 @@ class MossPolicy:
     @torch.no_grad()
     def predict_action(self, obs: Mapping[str, Any], dead: Iterable[str] = ()) -> PolicyOutput:
         batch = self.build_batch(obs, dead)
+        if self.noise == "episode":
+            self._generator.manual_seed(self._episode_seed)  # the same x_0 at every re-plan
         s = self.model.sample(batch, generator=self._generator, num_steps=self.num_steps, capture=self.capture)
         actions = self.normalizer.unnormalize_key("action", s.actions.float())[0]
         futures = {}

@@ -41,11 +41,15 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
+        action_noise: float = typer.Option(0.0, "--action-noise", help="std of the noise on the executed "
+                                           "translation (action units); the stored action is the expert's correction"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
         _check_task(task)
         if episodes <= 0:
             _fail(f"--episodes must be a positive int, got {episodes}")
+        if action_noise < 0:
+            _fail(f"--action-noise must be >= 0, got {action_noise}")
         from moss_core.data.lerobot import DatasetError
 
         from moss_plugins.sim.collect import collect
@@ -64,7 +68,7 @@ def register(app: typer.Typer) -> None:
 
             try:
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
-                              keep_failures=keep_failures, on_episode=tick)
+                              keep_failures=keep_failures, on_episode=tick, action_noise=action_noise)
             except (DatasetError, KeyError, ValueError) as exc:
                 _fail(str(exc).strip("'\"").replace("pass append=True", "pass --append"))
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"

@@ -43,8 +43,11 @@ def dataset_features(env: MossSimEnv) -> dict[str, dict[str, Any]]:
 
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bool = False, render: bool = False,
             modalities: Sequence[str] = (), keep_failures: bool = False,
-            on_episode: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
-    """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}."""
+            on_episode: Callable[[int, dict], None] | None = None, action_noise: float = 0.0) -> dict[str, Any]:
+    """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}.
+
+    ``action_noise`` > 0: noise-injected demonstrations (experts.run_expert): the executed
+    translation is perturbed, the stored action is the expert's corrective one."""
     from moss_core.data.lerobot import LeRobotWriter
 
     from moss_plugins.sim.experts import run_expert
@@ -65,7 +68,7 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
             def keep(obs, action):
                 frames.append({**obs, "action": np.asarray(action, dtype=np.float32)})
 
-            info = run_expert(env, seed=s, on_frame=keep)
+            info = run_expert(env, seed=s, on_frame=keep, action_noise=action_noise)
             attempts += 1
             successes += info["success"]
             if not info["success"]:

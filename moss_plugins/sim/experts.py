@@ -172,16 +172,33 @@ def make_expert(env: MossSimEnv, blind: bool = False, seed=None) -> WaypointExpe
     return EXPERTS[env.task_name](env, blind=blind, seed=seed)
 
 
-def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None) -> dict:
-    """One episode; ``on_frame(obs, action)`` sees every frame. Returns the final info + steps."""
+def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
+    """DART-style noise (Laskey et al. 2017) on the executed translation: a ~ N(a*, scale^2) on
+    dx dy dz (in action units, 1 = 3 cm), rotation and gripper untouched.  [7] -> [7]"""
+    out = np.array(action, dtype=np.float32)
+    out[:3] = np.clip(out[:3] + rng.normal(0.0, scale, size=3), -1.0, 1.0)
+    return out
+
+
+def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, action_noise: float = 0.0) -> dict:
+    """One episode; ``on_frame(obs, action)`` sees every frame with the expert's action.  Returns
+    the final info + steps.
+
+    ``action_noise`` > 0 executes a perturbed action (``perturb``) while ``on_frame`` still gets
+    the expert's own action for the state the perturbation led to: the corrective label that
+    teaches an imitator to recover from its own drift."""
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0 (std in action units), got {action_noise}")
     obs, info = env.reset(seed=seed)
     expert = make_expert(env, blind=blind, seed=[seed, 7919])  # its own stream, independent of the scene
     expert.reset()
+    noise_rng = np.random.default_rng([seed, 104729])
     for t in range(env.horizon):
         action = expert.act(obs)
         if on_frame is not None:
             on_frame(obs, action)
-        obs, _, terminated, truncated, info = env.step(action)
+        executed = perturb(action, noise_rng, action_noise) if action_noise > 0 else action
+        obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             break
     info["steps"] = t + 1

@@ -26,14 +26,25 @@ OSC_KP = (1500.0, 1500.0, 1500.0, 300.0, 300.0, 300.0)
 OSC_MAX_DELTA = (0.03, 0.03, 0.03, 0.2, 0.2, 0.2)  # m and rad per control step at input 1
 
 
+GRIP_DEADBAND = 0.5  # |gripper command| below this holds the fingers' target
+
+
 class FinePandaGripper(PandaGripper):
     """Panda gripper whose command moves 0.1 of its range per control step (stock: 0.2),
 
-    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range)."""
+    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range).
+
+    The command is ternary with a dead band: > GRIP_DEADBAND closes, < -GRIP_DEADBAND opens,
+    anything between holds.  robosuite's Panda gripper acts on sign(command), so "hold" needs an
+    exact 0.0, which a learned (regressed, sampled) action never is."""
 
     @property
     def speed(self):
         return 0.1
+
+    def format_action(self, action):
+        action = np.asarray(action, dtype=float)
+        return super().format_action(np.where(np.abs(action) >= GRIP_DEADBAND, np.sign(action), 0.0))
 
 
 GRIPPER_MAPPING.setdefault("FinePandaGripper", FinePandaGripper)
