@@ -75,3 +75,37 @@ def test_predict_action_unnormalises_model_samples(run):
     assert dead.attention[:, :, res.members.index("action"), res.members.index("torque")].max() == 0
     with pytest.raises(KeyError, match="no 'observation.torque'; pass dead"):
         policy.predict_action({k: v for k, v in obs.items() if k != "observation.torque"})
+
+
+def test_episode_noise_starts_every_replan_from_one_x0(run):
+    """noise="episode": every predict_action of an episode starts the flow from the same x_0 (the
+    generator is in one state at each sample call); noise="call" draws anew at each call; the
+    episode seed given to reset() gives each episode its own x_0."""
+    data, out = run
+    obs = obs_at(LeRobotDataset(data), 3)
+
+    def generator_states(policy, episode_seeds, calls=3):
+        seen = []
+        real = policy.model.sample
+
+        def spy(batch, generator=None, **kw):
+            seen.append(generator.get_state().clone())
+            return real(batch, generator=generator, **kw)
+
+        policy.model.sample = spy
+        per_episode = []
+        for s in episode_seeds:
+            policy.reset(seed=s)
+            seen.clear()
+            for _ in range(calls):
+                policy.predict_action(obs)
+            per_episode.append(list(seen))
+        return per_episode
+
+    same = generator_states(MossPolicy.from_checkpoint(out, noise="episode"), [7, 8])
+    assert all(torch.equal(s, ep[0]) for ep in same for s in ep)  # one x_0 per episode
+    assert not torch.equal(same[0][0], same[1][0])  # another episode, another x_0
+    fresh = generator_states(MossPolicy.from_checkpoint(out, noise="call"), [7])[0]
+    assert not torch.equal(fresh[0], fresh[1]) and torch.equal(fresh[0], same[0][0])
+    with pytest.raises(ValueError, match="noise must be one of call, episode"):
+        MossPolicy.from_checkpoint(out, noise="sometimes")

@@ -87,6 +87,10 @@ def register(app: typer.Typer) -> None:
         dead: List[str] = typer.Option([], "--dead", help="sensor treated as failed (stream masked, reading zeroed)"),
         zero: List[str] = typer.Option([], "--zero", help="sensor whose reading is zeroed (stream kept)"),
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
+        ensemble: int = typer.Option(1, "--ensemble", help="temporal ensembling: average the last N chunks' "
+                                     "actions for each step (1 = plain chunk execution)"),
+        noise: Optional[str] = typer.Option(None, "--noise", help="sampling noise: 'call' (new at every re-plan) "
+                                            "or 'episode' (one x_0 per episode); default: the policy's"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="also record the first episode (seed --seed) "
                                              "to this .rrd: signals, predicted futures, attention, events"),
     ) -> None:
@@ -115,14 +119,19 @@ def register(app: typer.Typer) -> None:
 
                     policy = MossPolicy.from_checkpoint(checkpoint)
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
-                               workers=workers, on_episode=tick)
+                               workers=workers, on_episode=tick, ensemble=ensemble, noise=noise)
             except (KeyError, ValueError, FileNotFoundError) as exc:
                 _fail(str(exc).strip("'\""))
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")
+        kinds = res["failure_kinds"]
+        typer.echo(f"  failures: {kinds['execution']} execution, {kinds['decision']} hidden decision")
         for reason, count in sorted(res["failures"].items(), key=lambda kv: -kv[1]):
-            typer.echo(f"  {reason or 'unknown'}: {count}")
+            kind = "decision" if reason in res["decision_failures"] else "execution"
+            typer.echo(f"  {reason or 'unknown'} ({kind}): {count}")
+        reached = ", ".join(f"{p} {n}" for p, n in res["phases"].items())
+        typer.echo(f"  phases reached: {reached}; execution failures stalled at: {res['stalled_at'] or '{}'}")
         res["checkpoint"] = str(checkpoint)
         if out is not None:
             out.parent.mkdir(parents=True, exist_ok=True)

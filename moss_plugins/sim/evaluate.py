@@ -175,6 +175,8 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
     from moss_plugins.sim.execution import ChunkExecutor
 
     ChunkExecutor(n_action_steps, ensemble, ensemble_decay)  # bad settings fail before any episode runs
+    if noise is not None and noise not in ("call", "episode"):
+        raise ValueError(f"noise must be 'call' or 'episode' (or None: the policy's own), got {noise!r}")
     dead, zero = tuple(dead), tuple(zero)
     jobs = [(seed + i, n_action_steps, dead, zero, ensemble, ensemble_decay) for i in range(episodes)]
     records: list[dict[str, Any]] = []

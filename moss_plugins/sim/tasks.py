@@ -100,8 +100,8 @@ class Task:
             self.progress[p] = self.progress[p] or bool(now)
 
     def stalled_at(self) -> str:
-        """The first phase not reached ("" when all were): where a failed episode stopped."""
-        return next((p for p in self.phases if not self.progress.get(p)), "")
+        """The first phase not reached ("all_reached" when all were): where a failed episode stopped."""
+        return next((p for p in self.phases if not self.progress.get(p)), "all_reached")
 
     # visible features
     def object_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
