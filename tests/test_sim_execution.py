@@ -152,3 +152,29 @@ def test_progress_latches_phases_in_order_and_says_where_a_timeout_stalled(name)
         assert summary["stalled_at"] == {task.phases[2]: 1}
     finally:
         env.close()
+
+
+def test_gripper_commands_inside_the_dead_band_hold():
+    """A learned policy's "hold" is never an exact 0: commands inside the dead band keep the
+    fingers' target where it is, commands past it close or open."""
+    from moss_plugins.sim.scene import GRIP_DEADBAND
+
+    env = MossSimEnv("SortByWeight")
+    try:
+        env.reset(seed=0)
+        gripper = env.sim_env.robot.gripper["right"]
+
+        def target_after(command):
+            before = np.array(gripper.current_action)
+            env.step(np.r_[np.zeros(6), command].astype(np.float32))
+            return before, np.array(gripper.current_action)
+
+        before, after = target_after(1.0)
+        assert not np.allclose(before, after)  # closing moves the target
+        for command in (0.3 * GRIP_DEADBAND, -0.9 * GRIP_DEADBAND, 0.0):
+            before, after = target_after(command)
+            assert np.array_equal(before, after), command
+        before, after = target_after(-1.5 * GRIP_DEADBAND)
+        assert not np.allclose(before, after)
+    finally:
+        env.close()
