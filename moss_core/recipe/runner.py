@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -201,6 +202,59 @@ def _truncate_metrics(path: Path, step: int) -> None:
     path.write_text("".join(ln + "\n" for ln in keep))
 
 
+#: recipe keys a resume may change: they extend or re-time the run, never the model or its math
+RESUMABLE_KEYS = ("stage1.steps", "stage2.steps", "checkpoint_every", "checkpoint_keep", "log_every", "device",
+                  "cpu_threads", "description", "distributed.strategy", "distributed.backend")
+
+
+class TrainingDiverged(RecipeError):
+    """The loss or the weights became NaN/inf; the run stopped before writing a bad checkpoint."""
+
+
+def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping) and k in ("stage1", "stage2", "optimizer", "distributed"):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_resume_changes(saved: Recipe, asked: Recipe, what: str) -> None:
+    """Refuse a resume whose recipe differs from the run's in any key outside RESUMABLE_KEYS."""
+    a, b = _flat(saved.to_dict()), _flat(asked.to_dict())
+    changed = [k for k in a if k not in RESUMABLE_KEYS and k != "name" and a[k] != b.get(k)]
+    if changed:
+        k = changed[0]
+        raise RecipeError(
+            f"--resume: {what} changes '{k}' ({a[k]!r} in the run, {b.get(k)!r} now); a resumed run keeps its model "
+            f"and optimisation; only {', '.join(RESUMABLE_KEYS)} may change (start a new --out for the rest)"
+        )
+
+
+def _resume_point(out: Path) -> tuple[Path | None, dict[str, Any] | None]:
+    """The newest step checkpoint whose weights and run state read back whole -> (dir, train state).
+
+    A damaged newer checkpoint is skipped with a message naming it and the one used instead.
+    """
+    cks = ckpt.list_checkpoints(out)
+    skipped: list[str] = []
+    for _, ck in reversed(cks):
+        try:
+            ckpt.read_checkpoint(ck)
+            state = ckpt.read_train_state(ck)
+        except ckpt.CheckpointError as exc:
+            skipped.append(str(exc))
+            continue
+        if skipped:
+            print(f"warning: {skipped[0]}; resuming from the previous complete checkpoint {ck}", file=sys.stderr)
+        return ck, state
+    if skipped:
+        raise ckpt.CheckpointError(f"--resume: no readable checkpoint in {out}; newest: {skipped[0]}")
+    return None, None
+
+
 def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str | Path,
           overrides: list[str] | Mapping[str, Any] | None = None, resume: bool = False,
           max_steps: int | None = None, progress: bool = False,
@@ -208,26 +262,38 @@ def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str 
           on_end: Callable[[torch.nn.Module], None] | None = None) -> Path:
     """Run a recipe; -> the run dir (its ``final/`` is the trained policy checkpoint).
 
-    resume:    continue RUN_DIR (``out``) from its latest checkpoint; recipe/data default to
-               the run's own; overrides still apply (e.g. a longer stage2.steps).
+    resume:    continue RUN_DIR (``out``) from its latest complete checkpoint; recipe/data
+               default to the run's own and, if given, must be the same; overrides may only
+               change RESUMABLE_KEYS (e.g. a longer stage2.steps).
     max_steps: stop after this global step with a checkpoint, as if killed (resume goes on).
     on_log:    called on rank 0 with each metrics record;  on_end: called on every rank with
                the trained model (before the process group closes).
     """
     out = Path(out)
     state = None
+    start_ck = None
     if resume:
-        latest = ckpt.latest_checkpoint(out)
-        if latest is not None:
-            saved = json.loads((latest / ckpt.CONFIG).read_text())
-            state = ckpt.read_train_state(latest)
+        start_ck, state = _resume_point(out)
+        if start_ck is not None:
+            saved = ckpt.read_config(start_ck)
         elif (out / RUN_FILE).exists():
             saved = json.loads((out / RUN_FILE).read_text())
         else:
             raise RecipeError(f"--resume: {out} holds no run (no {RUN_FILE}, no checkpoints/step-*)")
-        rec = recipe_from_dict({k: v for k, v in saved["recipe"].items() if k != "name"}, name=saved["recipe"]["name"])
-        rec = apply_overrides(rec, overrides).validate()
-        data = data or saved["data"]["root"]
+        base = recipe_from_dict({k: v for k, v in saved["recipe"].items() if k != "name"}, name=saved["recipe"]["name"])
+        if recipe is not None:
+            asked = recipe.name if isinstance(recipe, Recipe) else load_recipe(recipe).name
+            if asked != base.name:
+                raise RecipeError(f"--resume: {out} is a run of recipe '{base.name}', not '{asked}'; resume it without "
+                                  "a recipe (moss train --resume RUN) or start a new --out")
+        rec = apply_overrides(recipe_from_dict({k: v for k, v in saved["recipe"].items() if k != "name"},
+                                               name=saved["recipe"]["name"]), overrides).validate()
+        check_resume_changes(base, rec, "override")
+        saved_root = Path(saved["data"]["root"])
+        if data is not None and Path(data).resolve() != saved_root.resolve():
+            raise RecipeError(f"--resume: {out} was trained on --data {saved_root}, not {data}; its normalisation "
+                              "stats and batches come from that dataset (start a new --out to train on other data)")
+        data = saved_root
     else:
         if recipe is None or data is None:
             raise RecipeError("train needs a recipe and --data (or --resume RUN_DIR)")
@@ -239,22 +305,26 @@ def train(recipe: str | Path | Recipe | None, data: str | Path | None, out: str 
     if rec.cpu_threads > 0 and ctx.device.type == "cpu":
         torch.set_num_threads(rec.cpu_threads)
     try:
-        return _train(rec, data, out, ctx, state, max_steps, progress, on_log, on_end)
+        return _train(rec, data, out, ctx, state, max_steps, progress, on_log, on_end, start_ck)
     finally:
         torch.set_num_threads(threads)  # the caller's setting, also after an error
         dist_.teardown(ctx)
 
 
 def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | None, max_steps: int | None,
-           progress: bool, on_log, on_end) -> Path:
+           progress: bool, on_log, on_end, start_ck: Path | None = None) -> Path:
     prep = prepare(rec, data)  # every check; raises before anything is written
     if rec.batch_size % ctx.world:
         raise RecipeError(f"batch_size {rec.batch_size} is not divisible by the {ctx.world} processes")
     model = prep.model
     step = 0
     if state is not None:  # the step checkpoint the state came from (never a stale final/)
-        sd, _, _ = ckpt.read_checkpoint(ckpt.latest_checkpoint(out))
-        model.load_state_dict(sd, strict=True)
+        sd, _, _ = ckpt.read_checkpoint(start_ck)
+        try:
+            model.load_state_dict(sd, strict=True)
+        except RuntimeError as exc:
+            raise ckpt.CheckpointError(f"{start_ck}: weights do not fit this run's model "
+                                       f"({str(exc).splitlines()[0]})") from None
         step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
     model.to(ctx.device).train()
@@ -268,6 +338,16 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
             tmp.replace(out / RUN_FILE)
         _truncate_metrics(out / METRICS, step)
     dist_.barrier(ctx)
+    if state is not None and step >= total:
+        if progress and ctx.is_main:
+            print(f"run {out} is already complete ({step} of {total} steps); nothing to train (extend it with "
+                  f"e.g. stage2.steps={rec.stage2.steps + max(rec.stage2.steps, 1)})")
+        if not (out / "final" / ckpt.WEIGHTS).is_file() and ctx.is_main:
+            sd, cfg, _ = ckpt.read_checkpoint(start_ck)
+            ckpt.write_checkpoint(out, "final", sd, cfg, None)
+        if on_end is not None:
+            on_end(model)
+        return out
     bar = _Progress(total, step, enabled=progress and ctx.is_main)
     stop = total if max_steps is None else min(total, max_steps)
     begin = 0
@@ -295,6 +375,7 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
                 batch = make_batch(prep, step, ctx)
                 gen = step_generator(rec.seed, step, ctx.rank, ctx.device)
                 terms = wrapped(batch, rec.lambda_phy, use_act, gen)
+                _check_finite_loss(terms, step + 1, name, out, ctx)
                 opt.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 if rec.optimizer.grad_clip > 0:
@@ -339,11 +420,37 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
 def _save(prep: Prepared, out: Path, ctx, step: int, stage: str, opt, sched) -> None:
     sd = dist_.full_state_dict(prep.model, ctx)  # collective under fsdp: every rank calls
     opt_state = dist_.optimizer_state(prep.model, opt, ctx)
+    bad = [k for k, v in sd.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise TrainingDiverged(f"training diverged at step {step} ({stage}): weight '{bad[0]}' is NaN/inf after "
+                               f"the optimiser step; {_last_good(out)}")
     if ctx.is_main:
         train_state = {"step": step, "stage": stage, "optimizer": opt_state, "scheduler": sched.state_dict(),
                        "torch_rng": torch.get_rng_state()}
         ckpt.write_checkpoint(out, f"step-{step:06d}", sd, _run_config(prep, step, stage), train_state)
+        ckpt.prune_checkpoints(out, prep.recipe.checkpoint_keep)
     dist_.barrier(ctx)
+
+
+def _last_good(out: Path) -> str:
+    latest = ckpt.latest_checkpoint(out)
+    where = f"the last good checkpoint is {latest} (kept)" if latest else "no checkpoint was written yet"
+    return f"{where}; lower the learning rate or set optimizer.grad_clip > 0, then start again or --resume"
+
+
+def _check_finite_loss(terms: Mapping[str, torch.Tensor], step: int, stage: str, out: Path,
+                       ctx: dist_.DistContext) -> None:
+    """Stop (on every rank together) before a NaN/inf loss reaches the weights."""
+    finite = torch.isfinite(terms["loss"].detach()).all().to(torch.float32).reshape(1)
+    if ctx.enabled:
+        import torch.distributed as tdist
+
+        tdist.all_reduce(finite, op=tdist.ReduceOp.MIN)
+    if bool(finite.item()):
+        return
+    vals = ", ".join(f"{k}={float(v.detach()):.4g}" for k, v in terms.items())
+    raise TrainingDiverged(f"training diverged at step {step} ({stage}): loss is not finite ({vals}); "
+                           f"{_last_good(out)}")
 
 
 class _Progress:

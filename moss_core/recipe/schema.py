@@ -78,6 +78,7 @@ class Recipe:
     modality_dropout: float = 0.0
     seed: int = 0
     checkpoint_every: int = 1000
+    checkpoint_keep: int = 2  # newest step checkpoints kept; >= 2 leaves a fallback if the latest is damaged
     log_every: int = 10
     init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
     device: str = "auto"  # "auto" | "cpu" | "cuda"
@@ -119,7 +120,7 @@ class Recipe:
         if len(self.optimizer.betas) != 2:
             raise RecipeError(f"optimizer.betas must be two numbers, got {self.optimizer.betas}")
         for key, v in (("batch_size", self.batch_size), ("checkpoint_every", self.checkpoint_every),
-                       ("log_every", self.log_every)):
+                       ("checkpoint_keep", self.checkpoint_keep), ("log_every", self.log_every)):
             if v < 1:
                 raise RecipeError(f"{key} must be >= 1, got {v}")
         for s in ("stage1", "stage2"):
