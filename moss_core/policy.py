@@ -26,6 +26,25 @@ from moss_core.data.normalize import Normalizer
 from moss_core.recipe import checkpoint as ckpt
 
 
+class ObservationError(ValueError):
+    """An observation the policy cannot use: wrong size, not numbers, NaN/inf; names the key (one line)."""
+
+
+def observation_vector(key: str, value: Any, dim: int | None, hint: str = "") -> np.ndarray:
+    """``value`` as a finite float32 vector [dim]; anything else is an ObservationError naming ``key``."""
+    try:
+        x = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ObservationError(f"'{key}' is not numeric (got {type(value).__name__})") from None
+    if dim is not None and dim > 0 and x.size != dim:
+        raise ObservationError(f"'{key}' has {x.size} values (shape {list(x.shape)}), the policy expects {dim}")
+    x = x.reshape(-1)
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        raise ObservationError(f"'{key}' holds NaN/inf at channel(s) {bad[:8].tolist()}{hint}")
+    return x
+
+
 @dataclass
 class PolicyOutput:
     actions: np.ndarray  # [H, A] float32, un-normalised
@@ -82,7 +101,12 @@ class MossPolicy:
         return np.stack(rows), pad
 
     def build_batch(self, obs: Mapping[str, Any], dead: Iterable[str] = ()) -> dict[str, Any]:
-        """One observation -> a normalised batch of 1 (updates the past-window buffers)."""
+        """One observation -> a normalised batch of 1 (updates the past-window buffers).
+
+        Every input is checked before any state changes: key, size and finiteness, so a bad
+        frame raises ObservationError and never enters a past window.  A ``dead`` sensor's
+        reading is never read: its stream sees zeros and is masked out.
+        """
         dead = set(dead)
         unknown = dead - set(self.modalities)
         if unknown:
@@ -90,27 +114,39 @@ class MossPolicy:
         if "observation.state" not in obs:
             raise KeyError("observation needs 'observation.state'")
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))[None]  # noqa: E731
-        raw: dict[str, Any] = {"observation.state": t(obs["observation.state"]), "task": [str(obs.get("task", ""))]}
         cfg = self.model.config
+        state = observation_vector("observation.state", obs["observation.state"], cfg.state_dim or None)
+        raw: dict[str, Any] = {"observation.state": t(state), "task": [str(obs.get("task", ""))]}
         if cfg.backbone == "lowdim" and cfg.backbone_kwargs.get("env_dim"):
             if "observation.environment_state" not in obs:
                 raise KeyError("this policy's lowdim backbone needs 'observation.environment_state'")
-            raw["observation.environment_state"] = t(obs["observation.environment_state"])
+            env = observation_vector("observation.environment_state", obs["observation.environment_state"],
+                                     int(cfg.backbone_kwargs["env_dim"]))
+            raw["observation.environment_state"] = t(env)
         for k, v in obs.items():
             if k.startswith("observation.images.") or k in ("observation.vlm_features", "observation.vlm_mask"):
                 x = torch.as_tensor(np.asarray(v))[None]
+                if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                    raise ObservationError(f"'{k}' holds NaN/inf")
                 if k.startswith("observation.images.") and x.dtype == torch.uint8:
                     x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
                 raw[k] = x
-        for m in self.modalities:
+        frames: dict[str, np.ndarray | None] = {}
+        for m, d in zip(self.modalities, cfg.modality_dims):
             key = f"observation.{m}"
-            if key not in obs:
-                if m not in dead:
-                    raise KeyError(f"observation has no '{key}'; pass dead=('{m}',) if the sensor failed")
-                frame = np.zeros(cfg.modality_dims[self.modalities.index(m)], dtype=np.float32)
+            if m in dead:
+                frames[m] = None  # the reading, if any, is never read
+            elif key not in obs:
+                raise KeyError(f"observation has no '{key}'; pass dead=('{m}',) if the sensor failed")
             else:
-                frame = np.asarray(obs[key], dtype=np.float32).reshape(-1)
-            past, pad = self._window(m, frame)
+                frames[m] = observation_vector(key, obs[key], int(d), f"; pass dead=('{m}',) if the sensor failed")
+        for m, d in zip(self.modalities, cfg.modality_dims):  # all checked: now the windows move
+            key = f"observation.{m}"
+            if frames[m] is None:
+                self._past[m].clear()  # m_{t-H+1:t} of a failed sensor is all padding, zeros
+                past, pad = np.zeros((self.horizon, int(d)), np.float32), np.ones(self.horizon, bool)
+            else:
+                past, pad = self._window(m, frames[m])
             raw[f"{key}.past"] = t(past)
             raw[f"{key}.past_is_pad"] = torch.from_numpy(pad)[None]
             raw[f"{key}.present"] = torch.tensor([m not in dead])

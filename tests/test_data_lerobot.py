@@ -95,6 +95,7 @@ def test_interrupted_write_leaves_committed_dataset_intact(tmp_path):
     w.add_frame(frame(rng, 0), task="x")
     w.save_episode()
     w._pq.close()  # the process dies here: no close(), no info.json update
+    w._lock.release()  # ... and the OS drops its writer lock
     assert (tmp_path / "meta/info.json").read_bytes() == before
     ds = LeRobotDataset(tmp_path)
     assert ds.num_frames == 8 and len(ds.episodes) == 2

@@ -20,13 +20,27 @@ features are ``struct<bytes: binary, path: string>`` holding PNG bytes (the Hugg
 ``Image`` encoding), so a dataset recorded by LeRobot with images in the parquet loads as is.
 ``video`` features need a video decoder and are refused with a clear message when requested.
 
-Commit point: ``meta/info.json`` is written last, by rename.  A reader trusts only the
-episodes that info.json counts and the data files those episodes reference, so a writer
-killed half-way leaves the previous dataset intact (plus an ignorable temp file).
+Writing is safe against kills and against a second writer:
+
+* one writer at a time: ``create`` takes an advisory lock (``fcntl.flock`` on
+  ``.moss-writer.lock`` in the dataset folder) for the writer's life; a second writer is
+  refused with a clear message, and the lock dies with its process;
+* every file is written under a unique temp name and renamed (``moss_core.io``); a session
+  only ever adds new data/episode files, never rewrites a committed one;
+* commit order: data file, episodes file, tasks, stats, and last ``meta/info.json``, which
+  also records the sha256 of the stats it commits.  That last rename makes the episodes
+  visible.  A reader trusts only the episodes info.json counts and the files they
+  reference; stats.json that is ahead of info.json (a kill between the two renames) is
+  recognised by its digest and replaced by the committed episodes' own statistics;
+* the next writer, holding the lock, removes what a killed writer left (temp files,
+  episode and data files no committed episode references) before it adds anything.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
 import io
 import json
 import math
@@ -38,7 +52,10 @@ from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
+
+from moss_core.io import atomic_path, atomic_write_bytes
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder, as LeRobot
@@ -56,6 +73,8 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
 }
 NUMERIC_DTYPES = ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool")
 VISUAL_DTYPES = ("image", "video")
+LOCK_FILE = ".moss-writer.lock"
+STATS_DIGEST = "moss_stats_sha256"  # info.json key: digest of the meta/stats.json it commits
 
 
 class DatasetError(ValueError):
@@ -65,25 +84,87 @@ class DatasetError(ValueError):
 # ---------------------------------------------------------------------------------------------
 # small helpers
 # ---------------------------------------------------------------------------------------------
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_write_json(path: Path, obj: Any) -> None:
-    _atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+def _json_bytes(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=2) + "\n").encode()
 
 
 def _atomic_write_table(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
+def read_parquet(path: Path, root: Path | None = None, **kwargs: Any) -> pa.Table:
+    """pq.read_table with a DatasetError naming the file for a corrupt or unreadable one."""
+    try:
+        return pq.read_table(path, **kwargs)
+    except (pa.ArrowException, OSError) as exc:
+        name = path.relative_to(root) if root is not None else path
+        raise DatasetError(f"{root or path.parent}: {name} is corrupt or unreadable ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+class WriterLock:
+    """Advisory exclusive lock on ``root/.moss-writer.lock`` (held until ``release`` or process exit)."""
+
+    def __init__(self, root: Path):
+        root.mkdir(parents=True, exist_ok=True)
+        self.path = root / LOCK_FILE
+        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.release()
+            raise DatasetError(f"{root} is being written by another process (it holds {LOCK_FILE}); wait for it "
+                               "to finish, then append, or write to another folder") from None
+        except OSError:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None
+
+
+def _stats_shape(ft: Mapping[str, Any]) -> list[int]:
+    return [int(ft["shape"][2]), 1, 1] if ft["dtype"] == "image" else list(ft["shape"])
+
+
+def committed_episode_stats(rows: list[dict[str, Any]], features: Mapping[str, Mapping[str, Any]]
+                            ) -> dict[str, dict[str, Any]] | None:
+    """Dataset stats merged from committed episode rows' ``stats/<key>/*`` columns (None if a row lacks them)."""
+    merged: dict[str, RunningStats] = {}
+    for k, ft in features.items():
+        if ft["dtype"] in ("bool", "video"):
+            continue
+        cols = [f"stats/{k}/{n}" for n in ("mean", "std", "min", "max", "count")]
+        for r in rows:
+            if any(r.get(c) is None for c in cols):
+                return None
+            s = RunningStats.from_json({n: r[c] for n, c in zip(("mean", "std", "min", "max", "count"), cols)})
+            merged[k] = merged[k].merge(s) if k in merged else s
+    out = {}
+    for k, s in merged.items():
+        d = s.to_json()
+        shape = _stats_shape(features[k])
+        out[k] = {n: (np.asarray(v).reshape(shape).tolist() if n != "count" else v) for n, v in d.items()}
+    return out
+
+
+def _episode_rows(root: Path) -> list[tuple[Path, list[dict[str, Any]]]]:
+    """[(episodes file, its rows)] for every meta/episodes file (one vanishing mid-listing is skipped)."""
+    out = []
+    for p in sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet")):
+        try:
+            rows = read_parquet(p, root).to_pylist()
+        except DatasetError:
+            if not p.exists():
+                continue
+            raise
+        out.append((p, rows))
+    return out
 
 
 def _normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -164,8 +245,21 @@ def column_to_numpy(col: pa.ChunkedArray | pa.Array, shape: list[int], key: str 
     if isinstance(arr.type, pa.ExtensionType):
         arr = arr.storage
     n = len(arr)
+    rows = np.arange(n)  # the dataset row of each element at the current nesting level
+    level = 0
     while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+        if arr.null_count:
+            raise DatasetError(f"column '{key}' holds {arr.null_count} null lists")
+        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
+        if level < len(shape):
+            wrong = np.flatnonzero(lengths != shape[level])
+            if wrong.size:
+                r = int(rows[wrong[0]])
+                raise DatasetError(f"column '{key}': row {r} holds {int(lengths[wrong[0]])} values where info.json "
+                                   f"declares shape {list(shape)} ({len(np.unique(rows[wrong]))} bad rows)")
+        rows = np.repeat(rows, lengths)
         arr = arr.flatten()
+        level += 1
     if arr.null_count:
         raise DatasetError(f"column '{key}' holds {arr.null_count} null values")
     values = np.array(arr.to_numpy(zero_copy_only=False))  # writable copy, owned by numpy
@@ -242,9 +336,11 @@ class LeRobotWriter:
     place, writes the episodes file, tasks, stats and finally info.json (the commit point).
     """
 
-    def __init__(self, root: Path, info: dict[str, Any], check_finite: bool):
+    def __init__(self, root: Path, info: dict[str, Any], check_finite: bool, lock: WriterLock | None = None,
+                 committed: list[dict[str, Any]] | None = None):
         self.root = root
         self.info = info
+        self._lock = lock
         self.features = {k: v for k, v in info["features"].items() if k not in DEFAULT_FEATURES}
         self.fps = float(info["fps"])
         self.check_finite = check_finite
@@ -253,15 +349,14 @@ class LeRobotWriter:
         self._tasks: dict[str, int] = {}
         self._stats: dict[str, RunningStats] = {}
         if (root / "meta/tasks.parquet").exists():
-            t = pq.read_table(root / "meta/tasks.parquet").to_pydict()
+            t = read_parquet(root / "meta/tasks.parquet", root).to_pydict()
             self._tasks = dict(zip(t["task"], (int(i) for i in t["task_index"])))
-        if (root / "meta/stats.json").exists():
-            old = json.loads((root / "meta/stats.json").read_text())
-            self._stats = {k: RunningStats.from_json(v) for k, v in old.items() if k in self.features}
+        stats = _committed_stats(root, info, committed or [], self.features)
+        self._stats = {k: RunningStats.from_json(v) for k, v in stats.items() if k in self.features}
         self._file_index = self._next_file_index()
         self._data_path = root / DATA_PATH.format(chunk_index=self._file_index // CHUNKS_SIZE,
                                                   file_index=self._file_index % CHUNKS_SIZE)
-        self._data_tmp = self._data_path.with_name(f".{self._data_path.name}.tmp")
+        self._data_commit: contextlib.AbstractContextManager[Path] | None = None  # atomic_path of the data file
         self._schema = pa.schema(
             [(k, _arrow_type(ft)) for k, ft in self.features.items()]
             + [("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
@@ -282,11 +377,22 @@ class LeRobotWriter:
         """Open ``root`` for writing.  An existing dataset needs ``append=True`` and the same schema."""
         root = Path(root)
         feats = _normalise_features(features)
+        lock = WriterLock(root)  # before reading anything: the committed state cannot move under us
+        try:
+            return cls._open_locked(root, fps, robot_type, feats, append, check_finite, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _open_locked(cls, root: Path, fps: float, robot_type: str, feats: dict[str, dict[str, Any]], append: bool,
+                     check_finite: bool, lock: WriterLock) -> "LeRobotWriter":
         info_path = root / "meta/info.json"
+        committed: list[dict[str, Any]] = []
         if info_path.exists():
             if not append:
                 raise DatasetError(f"{root} already holds a dataset (meta/info.json); pass append=True to add episodes")
-            info = json.loads(info_path.read_text())
+            info = _read_info(root)
             old = {k: v for k, v in info["features"].items() if k not in DEFAULT_FEATURES}
             if set(old) != set(feats):
                 raise DatasetError(
@@ -303,7 +409,9 @@ class LeRobotWriter:
                 raise DatasetError(f"cannot append to {root}: fps {info['fps']} there, {fps} here")
             if info.get("robot_type") != robot_type:
                 raise DatasetError(f"cannot append to {root}: robot_type '{info.get('robot_type')}' there, '{robot_type}' here")
+            committed = _remove_uncommitted(root, info)
         else:
+            _remove_uncommitted(root, None)
             info = {
                 "codebase_version": CODEBASE_VERSION,
                 "robot_type": robot_type,
@@ -319,7 +427,7 @@ class LeRobotWriter:
                 "video_path": None,
                 "features": {**feats, **DEFAULT_FEATURES},
             }
-        return cls(root, info, check_finite)
+        return cls(root, info, check_finite, lock, committed)
 
     def _next_file_index(self) -> int:
         used = [-1]
@@ -392,8 +500,8 @@ class LeRobotWriter:
         columns["task_index"] = pa.array(np.array([self._tasks[t] for t in self._frame_tasks], dtype=np.int64))
         table = pa.Table.from_pydict(columns, schema=self._schema)
         if self._pq is None:
-            self._data_tmp.parent.mkdir(parents=True, exist_ok=True)
-            self._pq = pq.ParquetWriter(self._data_tmp, self._schema)
+            self._data_commit = atomic_path(self._data_path)
+            self._pq = pq.ParquetWriter(self._data_commit.__enter__(), self._schema)
         self._pq.write_table(table)
         for k, s in ep_stats.items():
             self._stats[k] = self._stats[k].merge(s) if k in self._stats else s
@@ -419,31 +527,51 @@ class LeRobotWriter:
         return ep
 
     def close(self) -> Path:
-        """Commit: data file, episodes file, tasks, stats, then info.json.  Unsaved frames are dropped."""
+        """Commit: data file, episodes file, tasks, stats, then info.json (the one rename that makes
+        this session's episodes visible).  Unsaved frames are dropped."""
         if self._closed:
             return self.root
         self._closed = True
-        if self._pq is None:  # nothing written this session
-            if not (self.root / "meta/info.json").exists():
-                _atomic_write_json(self.root / "meta/info.json", self.info)
+        try:
+            if self._pq is None:  # nothing written this session
+                if not (self.root / "meta/info.json").exists():
+                    atomic_write_bytes(self.root / "meta/info.json", _json_bytes(self.info))
+                return self.root
+            self._pq.close()
+            commit, self._data_commit = self._data_commit, None
+            commit.__exit__(None, None, None)  # fsync + rename: the data file is in place, not yet referenced
+            ep_path = self.root / EPISODES_PATH.format(chunk_index=self._file_index // CHUNKS_SIZE,
+                                                       file_index=self._file_index % CHUNKS_SIZE)
+            _atomic_write_table(ep_path, _episodes_table(self._episodes))
+            tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
+            _atomic_write_table(self.root / "meta/tasks.parquet",
+                                pa.table({"task_index": pa.array([i for _, i in tasks], pa.int64()),
+                                          "task": pa.array([t for t, _ in tasks], pa.string())}))
+            stats = _json_bytes({k: s.to_json() for k, s in self._stats.items()})
+            atomic_write_bytes(self.root / "meta/stats.json", stats)
+            info = dict(self.info)
+            info["total_episodes"] = self.num_episodes
+            info["total_frames"] = self._frame_base + self._n_written
+            info["total_tasks"] = len(self._tasks)
+            info["splits"] = {"train": f"0:{self.num_episodes}"}
+            info[STATS_DIGEST] = hashlib.sha256(stats).hexdigest()
+            atomic_write_bytes(self.root / "meta/info.json", _json_bytes(info))  # the commit
             return self.root
-        self._pq.close()
-        os.replace(self._data_tmp, self._data_path)
-        ep_path = self.root / EPISODES_PATH.format(chunk_index=self._file_index // CHUNKS_SIZE,
-                                                   file_index=self._file_index % CHUNKS_SIZE)
-        _atomic_write_table(ep_path, _episodes_table(self._episodes))
-        tasks = sorted(self._tasks.items(), key=lambda kv: kv[1])
-        _atomic_write_table(self.root / "meta/tasks.parquet",
-                            pa.table({"task_index": pa.array([i for _, i in tasks], pa.int64()),
-                                      "task": pa.array([t for t, _ in tasks], pa.string())}))
-        _atomic_write_json(self.root / "meta/stats.json", {k: s.to_json() for k, s in self._stats.items()})
-        info = dict(self.info)
-        info["total_episodes"] = self.num_episodes
-        info["total_frames"] = self._frame_base + self._n_written
-        info["total_tasks"] = len(self._tasks)
-        info["splits"] = {"train": f"0:{self.num_episodes}"}
-        _atomic_write_json(self.root / "meta/info.json", info)
-        return self.root
+        finally:
+            self._drop_data_temp()
+            self.release()
+
+    def _drop_data_temp(self) -> None:
+        if self._data_commit is not None:  # the session's data file never made it: remove its temp
+            commit, self._data_commit = self._data_commit, None
+            with contextlib.suppress(Exception):
+                commit.__exit__(DatasetError, DatasetError("write abandoned"), None)
+
+    def release(self) -> None:
+        """Give up the writer lock (close() and an error exit do it; a killed process loses it anyway)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __enter__(self) -> "LeRobotWriter":
         return self
@@ -451,10 +579,79 @@ class LeRobotWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.close()
-        elif self._pq is not None:  # an error: leave the committed dataset as it was
-            self._pq.close()
-            self._data_tmp.unlink(missing_ok=True)
-            self._closed = True
+            return
+        if self._pq is not None:  # an error: leave the committed dataset as it was
+            with contextlib.suppress(Exception):
+                self._pq.close()
+        self._drop_data_temp()
+        self._closed = True
+        self.release()
+
+
+def _read_info(root: Path) -> dict[str, Any]:
+    path = root / "meta/info.json"
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{root}: meta/info.json is unreadable ({type(exc).__name__}: {exc})") from None
+    for key in ("features", "fps", "total_episodes", "total_frames"):
+        if key not in info:
+            raise DatasetError(f"{root}: meta/info.json has no '{key}'")
+    return info
+
+
+def _stats_digest_ok(root: Path, info: Mapping[str, Any]) -> bool:
+    """stats.json is the one info.json committed (always true for a dataset written elsewhere)."""
+    want = info.get(STATS_DIGEST)
+    path = root / "meta/stats.json"
+    if want is None:
+        return True
+    return path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == want
+
+
+def _committed_stats(root: Path, info: Mapping[str, Any], rows: list[dict[str, Any]],
+                     features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """meta/stats.json if info.json committed it, else the committed episodes' stats merged."""
+    path = root / "meta/stats.json"
+    if _stats_digest_ok(root, info):
+        if not path.exists():
+            return {}
+        try:
+            return json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"{root}: meta/stats.json is unreadable ({exc})") from None
+    stats = committed_episode_stats(rows, features)
+    if stats is None:
+        raise DatasetError(f"{root}: meta/stats.json is not the one meta/info.json committed, and the episodes "
+                           "carry no stats to rebuild it from")
+    return stats
+
+
+def _remove_uncommitted(root: Path, info: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """With the writer lock held: delete what a killed writer left; -> the committed episode rows.
+
+    Left-overs: temp files, episode files holding no committed episode, data files that no
+    committed episode references.
+    """
+    n = int(info["total_episodes"]) if info is not None else 0
+    for folder in (root / "data", root / "meta"):
+        for tmp in folder.rglob(".*.tmp") if folder.exists() else []:
+            if tmp.is_file():
+                tmp.unlink(missing_ok=True)
+    committed: list[dict[str, Any]] = []
+    for path, rows in _episode_rows(root):
+        keep = [r for r in rows if int(r["episode_index"]) < n]
+        if keep:
+            committed.extend(keep)
+        else:
+            path.unlink()
+    used = {(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0))) for r in committed}
+    template = (info or {}).get("data_path", DATA_PATH)
+    keep_files = {root / template.format(chunk_index=c, file_index=f) for c, f in used}
+    for p in root.glob("data/chunk-*/file-*.parquet"):
+        if p not in keep_files:
+            p.unlink()
+    return committed
 
 
 def _episodes_table(records: list[dict[str, Any]]) -> pa.Table:
@@ -467,6 +664,33 @@ def _episodes_table(records: list[dict[str, Any]]) -> pa.Table:
 # ---------------------------------------------------------------------------------------------
 # reader
 # ---------------------------------------------------------------------------------------------
+def _short(xs: list[int], n: int = 8) -> str:
+    return ", ".join(map(str, xs[:n])) + (", ..." if len(xs) > n else "")
+
+
+def _check_episode_bounds(root: Path, episodes: list[dict[str, Any]], index: np.ndarray, episode_index: np.ndarray,
+                          frame_index: np.ndarray) -> None:
+    """Frames are rows 0..N-1 (by ``index``) and each episode's [from, to) holds exactly its own frames, in order."""
+    n = len(index)
+    if not np.array_equal(index, np.arange(n)):
+        bad = int(np.flatnonzero(index != np.arange(n))[0])
+        raise DatasetError(f"{root}: frame 'index' column is not 0..{n - 1} (row {bad} holds {int(index[bad])}; "
+                           "duplicated or missing frames)")
+    lo = 0
+    for e in episodes:
+        ep, a, b = int(e["episode_index"]), int(e["dataset_from_index"]), int(e["dataset_to_index"])
+        length = int(e.get("length", b - a))
+        if a != lo or b - a != length or b > n:
+            raise DatasetError(f"{root}: meta/episodes gives episode {ep} rows [{a}, {b}) (length {length}); expected "
+                               f"to start at row {lo} and span its length within the {n} frames")
+        if not (episode_index[a:b] == ep).all() or not np.array_equal(frame_index[a:b], np.arange(b - a)):
+            row = a + int(np.flatnonzero((episode_index[a:b] != ep) | (frame_index[a:b] != np.arange(b - a)))[0])
+            raise DatasetError(f"{root}: meta/episodes puts row {row} in episode {ep}, but that frame says episode "
+                               f"{int(episode_index[row])}, frame {int(frame_index[row])} (boundaries disagree with "
+                               "episode_index)")
+        lo = b
+    if lo != n:
+        raise DatasetError(f"{root}: meta/episodes covers rows [0, {lo}), the data holds {n} frames")
 class LeRobotDataset:
     """A LeRobot v3.0 dataset in memory: numeric features as numpy, images decoded on demand.
 
@@ -483,7 +707,7 @@ class LeRobotDataset:
         info_path = self.root / "meta/info.json"
         if not info_path.exists():
             raise DatasetError(f"{self.root} is not a LeRobot dataset: meta/info.json is missing")
-        self.info = json.loads(info_path.read_text())
+        self.info = _read_info(self.root)
         version = str(self.info.get("codebase_version", ""))
         if not version.startswith("v3"):
             raise DatasetError(f"{self.root}: codebase_version '{version}' is not supported; need v3.x (LeRobot v3.0 layout)")
@@ -506,15 +730,15 @@ class LeRobotDataset:
                 )
         # episodes: only those counted by info.json (the commit point)
         n_episodes = int(self.info["total_episodes"])
-        ep_files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
+        ep_files = _episode_rows(self.root)
         if not ep_files and n_episodes:
             raise DatasetError(f"{self.root}: meta/episodes/chunk-*/file-*.parquet missing")
-        ep_rows: list[dict[str, Any]] = []
-        for p in ep_files:
-            ep_rows.extend(pq.read_table(p).to_pylist())
-        ep_rows = sorted((r for r in ep_rows if int(r["episode_index"]) < n_episodes), key=lambda r: r["episode_index"])
-        if len(ep_rows) != n_episodes:
-            raise DatasetError(f"{self.root}: info.json counts {n_episodes} episodes, meta/episodes holds {len(ep_rows)}")
+        ep_rows = sorted((r for _, rows in ep_files for r in rows if int(r["episode_index"]) < n_episodes),
+                         key=lambda r: r["episode_index"])
+        if [int(r["episode_index"]) for r in ep_rows] != list(range(n_episodes)):
+            seen = [int(r["episode_index"]) for r in ep_rows]
+            raise DatasetError(f"{self.root}: info.json counts {n_episodes} episodes, meta/episodes holds "
+                               f"{len(ep_rows)} rows for them (episode indices {_short(seen)}; each must appear once)")
         self.episodes = [{k: v for k, v in r.items() if not k.startswith("stats/")} for r in ep_rows]
         # data files referenced by those episodes
         files = sorted({(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0))) for r in ep_rows})
@@ -525,11 +749,15 @@ class LeRobotDataset:
             path = self.root / template.format(chunk_index=c, file_index=f, episode_chunk=c, episode_index=f)
             if not path.exists():
                 raise DatasetError(f"{self.root}: data file {path.relative_to(self.root)} referenced by meta/episodes is missing")
-            schema_names = pq.read_schema(path).names
+            try:
+                schema_names = pq.read_schema(path).names
+            except (pa.ArrowException, OSError) as exc:
+                raise DatasetError(f"{self.root}: {path.relative_to(self.root)} is corrupt or unreadable "
+                                   f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
             absent = [k for k in columns if k not in schema_names]
             if absent:
                 raise DatasetError(f"{path.relative_to(self.root)}: column {absent[0]!r} declared in info.json is missing")
-            tables.append(pq.read_table(path, columns=columns))
+            tables.append(read_parquet(path, self.root, columns=columns))
         table = pa.concat_tables(tables) if tables else None
         n_total = int(self.info["total_frames"])
         if table is not None:
@@ -547,6 +775,9 @@ class LeRobotDataset:
         empty = np.zeros(0, np.int64)
         self.episode_index = empty if table is None else table.column("episode_index").to_numpy().astype(np.int64)
         self.frame_index = empty if table is None else table.column("frame_index").to_numpy().astype(np.int64)
+        if table is not None:
+            _check_episode_bounds(self.root, ep_rows, table.column("index").to_numpy(), self.episode_index,
+                                  self.frame_index)
         self.task_index = empty if table is None else table.column("task_index").to_numpy().astype(np.int64)
         self.arrays: dict[str, np.ndarray] = {}
         self._images: dict[str, pa.ChunkedArray] = {}
@@ -561,14 +792,13 @@ class LeRobotDataset:
         tasks_path = self.root / "meta/tasks.parquet"
         self.tasks: list[str] = []
         if tasks_path.exists():
-            t = pq.read_table(tasks_path)
+            t = read_parquet(tasks_path, self.root)
             names = t.column("task").to_pylist() if "task" in t.column_names else t.column("__index_level_0__").to_pylist()
             idx = t.column("task_index").to_pylist()
             self.tasks = [""] * (max(idx) + 1 if idx else 0)
             for i, name in zip(idx, names):
                 self.tasks[int(i)] = name
-        stats_path = self.root / "meta/stats.json"
-        self.stats: dict[str, dict[str, Any]] = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+        self.stats: dict[str, dict[str, Any]] = _committed_stats(self.root, self.info, ep_rows, self.features)
 
     # -- access --------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -25,10 +25,26 @@ EPS = 1e-6
 SUFFIXES = ("", ".past", ".future")
 
 
+def _checked(entry: Mapping[str, Any], name: str, key: str, source: str) -> Tensor:
+    """One statistic as a flat float32 tensor; missing, non-numeric, NaN/inf or negative std is refused by key."""
+    if name not in entry:
+        raise DatasetError(f"{source}: '{key}' has no '{name}'")
+    try:
+        x = np.asarray(entry[name], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{source}: '{key}' {name} is not a list of numbers") from None
+    bad = np.flatnonzero(~np.isfinite(x) | (x < 0 if name == "std" else False))
+    if bad.size:
+        raise DatasetError(f"{source}: '{key}' {name} holds {x[bad[0]]} at channel {int(bad[0])} "
+                           f"({'must be finite and >= 0' if name == 'std' else 'must be finite'}); recompute the stats")
+    return torch.as_tensor(x.astype(np.float32))
+
+
 class Normalizer:
     """stats {key: {mean, std, min, max}} (lists, shape of one frame), modes {key: mode}."""
 
-    def __init__(self, stats: Mapping[str, Mapping[str, Any]], modes: Mapping[str, str]):
+    def __init__(self, stats: Mapping[str, Mapping[str, Any]], modes: Mapping[str, str], source: str = "stats"):
+        """``source`` names where the stats came from in errors (a stats.json, a checkpoint)."""
         self.modes = dict(modes)
         self.stats: dict[str, dict[str, Tensor]] = {}
         for key, mode in self.modes.items():
@@ -38,8 +54,7 @@ class Normalizer:
                 continue
             if key not in stats:
                 raise DatasetError(f"no statistics for '{key}'; stats hold: {', '.join(sorted(stats)) or '(none)'}")
-            self.stats[key] = {s: torch.as_tensor(np.asarray(stats[key][s], dtype=np.float32).reshape(-1))
-                               for s in ("mean", "std", "min", "max")}
+            self.stats[key] = {s: _checked(stats[key], s, key, source) for s in ("mean", "std", "min", "max")}
 
     @classmethod
     def from_dataset(cls, ds: LeRobotDataset, modes: Mapping[str, str]) -> "Normalizer":
@@ -50,7 +65,7 @@ class Normalizer:
                 stats[key] = ds.stats[key]
             elif key in ds.arrays:
                 stats[key] = RunningStats.of(ds.arrays[key].reshape(len(ds), -1)).to_json()
-        return cls(stats, modes)
+        return cls(stats, modes, source=f"{ds.root}/meta/stats.json")
 
     def to_dict(self) -> dict[str, Any]:
         return {"modes": self.modes,
@@ -58,7 +73,7 @@ class Normalizer:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "Normalizer":
-        return cls(d["stats"], d["modes"])
+        return cls(d["stats"], d["modes"], source="the checkpoint's processor stats")
 
     # -- the maps ------------------------------------------------------------------------------
     def normalize_key(self, key: str, x: Tensor) -> Tensor:
