@@ -87,6 +87,21 @@ class _Group:
     failures: dict[str, Failure] = field(default_factory=dict)
 
 
+def _kind_problem(group: str, name: str, obj: Any) -> str:
+    """Why ``obj`` cannot be the ``group`` entry ``name`` ("" if it can): wrong kind, or a spec of another name."""
+    if group in ("modalities", "embodiments"):
+        from moss_core.specs import EmbodimentSpec, ModalitySpec
+
+        kind = ModalitySpec if group == "modalities" else EmbodimentSpec
+        if not isinstance(obj, kind):
+            return f"entry point resolves to a {type(obj).__name__}, not a {kind.__name__}"
+        if obj.name != name:
+            return f"entry point name '{name}' differs from the spec's name '{obj.name}'; make them agree"
+    elif group in ("experts", "backbones") and not isinstance(obj, type):
+        return f"entry point resolves to a {type(obj).__name__}, not a {SINGULAR[group]} class"
+    return ""
+
+
 class Registry:
     """Entry points loaded on first use, per group; runtime registrations on top."""
 
@@ -119,8 +134,12 @@ class Registry:
                 obj = importlib.import_module(module)
                 for part in attr.split(".") if attr else []:
                     obj = getattr(obj, part)
+                problem = _kind_problem(group, name, obj)
             except Exception as exc:  # a broken plugin must not break the others
                 loaded.failures[name] = Failure(group, name, package, target, f"{type(exc).__name__}: {exc}")
+                continue
+            if problem:
+                loaded.failures[name] = Failure(group, name, package, target, problem)
                 continue
             loaded.entries[name] = Entry(group, name, obj, package, target)
         self._groups[group] = loaded

@@ -57,7 +57,7 @@ class ModalitySpec:
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
             raise SpecError(f"modality name '{self.name}' must be a Python identifier")
-        if not isinstance(self.dim, int) or self.dim <= 0:
+        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim <= 0:
             raise SpecError(f"modality '{self.name}': dim must be a positive int, got {self.dim!r}")
         if self.channel_names is not None and len(self.channel_names) != self.dim:
             raise SpecError(
@@ -101,6 +101,19 @@ class ModalitySpec:
         for part in attr.split("."):
             obj = getattr(obj, part)
         return obj
+
+
+def _positive_int(value: Any, where: str, key: str) -> int:
+    """A TOML dim/size: an integer > 0 (not a bool, float or string), else one line naming file and key."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise SpecError(f"{where}: {key} must be a positive integer, got {value!r}")
+    return value
+
+
+def _table(value: Any, where: str, key: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise SpecError(f"{where}: {key} must be a table, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -155,33 +168,49 @@ class EmbodimentSpec:
             state = data["state"]
         except KeyError as exc:
             raise SpecError(f"{where}: missing required key {exc.args[0]!r} (need name, [action], [state])") from None
+        if not isinstance(name, str) or not name:
+            raise SpecError(f"{where}: name must be a non-empty string, got {name!r}")
+        dims = {}
         for section, table in (("action", action), ("state", state)):
+            table = _table(table, where, f"[{section}]")
             if "dim" not in table:
                 raise SpecError(f"{where}: [{section}] needs 'dim'")
+            dims[section] = _positive_int(table["dim"], where, f"[{section}] dim")
             names = table.get("names")
-            if names is not None and len(names) != table["dim"]:
+            if names is not None and len(names) != dims[section]:
                 raise SpecError(f"{where}: [{section}] has dim {table['dim']} but {len(names)} names")
         sensors = {}
-        for mod, table in data.get("sensors", {}).items():
+        for mod, table in _table(data.get("sensors", {}), where, "[sensors]").items():
+            table = _table(table, where, f"[sensors.{mod}]")
             if "dim" not in table:
                 raise SpecError(f"{where}: [sensors.{mod}] needs 'dim'")
             sensors[mod] = SensorSpec(
                 modality=mod,
-                dim=int(table["dim"]),
+                dim=_positive_int(table["dim"], where, f"[sensors.{mod}] dim"),
                 rate_hz=table.get("rate_hz"),
                 description=table.get("description", ""),
             )
+        cameras = []
+        for i, c in enumerate(data.get("cameras", [])):
+            c = _table(c, where, f"[[cameras]] #{i + 1}")
+            if "name" not in c:
+                raise SpecError(f"{where}: [[cameras]] #{i + 1} needs 'name'")
+            cameras.append(CameraSpec(c["name"], _positive_int(c.get("height"), where, f"[[cameras]] '{c['name']}' height"),
+                                      _positive_int(c.get("width"), where, f"[[cameras]] '{c['name']}' width")))
+        fps = data.get("fps", 20.0)
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+            raise SpecError(f"{where}: fps must be a positive number, got {fps!r}")
         return cls(
             name=name,
             action=ActionSpec(
-                dim=int(action["dim"]),
+                dim=dims["action"],
                 kind=action.get("kind", "absolute_joint_position"),
                 names=tuple(action["names"]) if "names" in action else None,
             ),
-            state=StateSpec(dim=int(state["dim"]), names=tuple(state["names"]) if "names" in state else None),
-            cameras=tuple(CameraSpec(c["name"], int(c["height"]), int(c["width"])) for c in data.get("cameras", [])),
+            state=StateSpec(dim=dims["state"], names=tuple(state["names"]) if "names" in state else None),
+            cameras=tuple(cameras),
             sensors=sensors,
-            fps=float(data.get("fps", 20.0)),
+            fps=float(fps),
             family=data.get("family", "real"),
             description=data.get("description", ""),
             source=source,

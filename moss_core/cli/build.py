@@ -31,6 +31,7 @@ def build(
     no_future_prediction: bool = typer.Option(False, "--no-future-prediction"),
     weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
+    force: bool = typer.Option(False, "--force", help="replace a model or trained run already in --out"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
 ) -> None:
     """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
@@ -40,6 +41,8 @@ def build(
     from moss_core.report import model_table
 
     with handled():
+        if out is not None:
+            check_out_folder(out, force)  # before any building: refuse or fail fast
         config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
@@ -56,6 +59,22 @@ def build(
             with console.status(f"writing {out}..."):
                 model.save_pretrained(out)
             console.print(f"wrote {out / 'config.json'} and {out / 'model.safetensors'}")
+
+
+def check_out_folder(out: Path, force: bool) -> None:
+    """``--out`` must not hold a model or a run (unless ``force``) and must be writable, checked up front."""
+    import os
+
+    from moss_core.io import atomic_write_bytes
+
+    held = [p for p in ("config.json", "model.safetensors", "final", "run.json", "checkpoints") if (out / p).exists()]
+    if held and not force:
+        raise ValueError(f"--out {out} already holds {', '.join(held)} (a model or a trained run); choose another "
+                         "folder or pass --force to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / f".moss-write-probe-{os.getpid()}"
+    atomic_write_bytes(probe, b"")  # PermissionError / read-only / full disk: one line, before building
+    probe.unlink()
 
 
 def list_cmd(

@@ -8,10 +8,7 @@ from typing import List, Optional
 
 import typer
 
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=2)
+from moss_core.cli.errors import fail, handled
 
 
 def _check_task(task: str) -> None:
@@ -20,7 +17,7 @@ def _check_task(task: str) -> None:
     if task not in TASKS:
         from moss_plugins.sim.env import unknown_task_message
 
-        _fail(unknown_task_message(task))
+        fail(unknown_task_message(task))
 
 
 def _progress():
@@ -45,9 +42,7 @@ def register(app: typer.Typer) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
-        from moss_core.data.lerobot import DatasetError
-
+            fail(f"--episodes must be a positive int, got {episodes}")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:
@@ -62,15 +57,13 @@ def register(app: typer.Typer) -> None:
                     bar.advance(job)
                 bar.update(job, last=f"seed {rec['seed']}: {mark}  (expert {ok[0]}/{ok[1]})")
 
-            try:
+            with handled():
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
                               keep_failures=keep_failures, on_episode=tick)
-            except (DatasetError, KeyError, ValueError) as exc:
-                _fail(str(exc).strip("'\"").replace("pass append=True", "pass --append"))
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"
                    f"{res['attempts']}, failures {res['failures'] or '{}'}, next seed {res['next_seed']})")
         if res["written"] < episodes:
-            _fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
+            fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
 
     @app.command("eval")
     def eval_cmd(
@@ -89,9 +82,9 @@ def register(app: typer.Typer) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
+            fail(f"--episodes must be a positive int, got {episodes}")
         if not checkpoint.exists():
-            _fail(f"checkpoint {checkpoint} does not exist")
+            fail(f"checkpoint {checkpoint} does not exist")
         from moss_plugins.sim.evaluate import evaluate
 
         with _progress() as bar:
@@ -103,7 +96,7 @@ def register(app: typer.Typer) -> None:
                 bar.advance(job)
                 bar.update(job, last=f"{ok[0]}/{i + 1} ok" + ("" if rec["success"] else f", last: {rec['failure']}"))
 
-            try:
+            with handled():
                 if workers > 1:
                     policy = str(checkpoint)
                 else:
@@ -112,8 +105,6 @@ def register(app: typer.Typer) -> None:
                     policy = MossPolicy.from_checkpoint(checkpoint)
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                workers=workers, on_episode=tick)
-            except (KeyError, ValueError, FileNotFoundError) as exc:
-                _fail(str(exc).strip("'\""))
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")

@@ -39,13 +39,25 @@ def train(
         overrides.insert(0, recipe)
         recipe = None
     main = int(os.environ.get("RANK", "0")) == 0
-    with handled(RecipeError, DatasetError, CheckpointError):
-        if resume is not None:
-            run_dir = run(recipe, data, resume, overrides, resume=True, max_steps=max_steps, progress=main and not quiet)
-        else:
-            if recipe is None or data is None or out is None:
-                raise RecipeError("usage: moss train RECIPE --data DIR --out RUN_DIR [KEY=VALUE ...] | moss train --resume RUN_DIR")
-            run_dir = run(recipe, data, out, overrides, max_steps=max_steps, progress=main and not quiet)
+    run_dir = resume if resume is not None else out
+    try:
+        with handled(RecipeError, DatasetError, CheckpointError):
+            if resume is not None:
+                run_dir = run(recipe, data, resume, overrides, resume=True, max_steps=max_steps,
+                              progress=main and not quiet)
+            else:
+                if recipe is None or data is None or out is None:
+                    raise RecipeError("usage: moss train RECIPE --data DIR --out RUN_DIR [KEY=VALUE ...] | "
+                                      "moss train --resume RUN_DIR")
+                run_dir = run(recipe, data, out, overrides, max_steps=max_steps, progress=main and not quiet)
+    except KeyboardInterrupt:
+        if main:
+            from moss_core.recipe.checkpoint import latest_checkpoint
+
+            latest = latest_checkpoint(run_dir) if run_dir is not None else None
+            saved = f"the last checkpoint is {latest}; " if latest else "no checkpoint was written yet; "
+            typer.echo(f"interrupted: {saved}resume with: moss train --resume {run_dir}", err=True)
+        raise typer.Exit(130) from None
     if main:
         final = run_dir / "final"
         where = final if final.exists() else run_dir

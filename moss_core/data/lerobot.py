@@ -391,7 +391,7 @@ class LeRobotWriter:
         committed: list[dict[str, Any]] = []
         if info_path.exists():
             if not append:
-                raise DatasetError(f"{root} already holds a dataset (meta/info.json); pass append=True to add episodes")
+                raise DatasetError(f"{root} already holds a dataset (meta/info.json); pass append=True (--append) to add episodes")
             info = _read_info(root)
             old = {k: v for k, v in info["features"].items() if k not in DEFAULT_FEATURES}
             if set(old) != set(feats):
