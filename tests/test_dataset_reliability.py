@@ -169,3 +169,23 @@ def test_stats_ahead_of_info_are_not_trusted(tmp_path):
     stats["action"]["mean"] = [1e6, 1e6]
     (tmp_path / "meta/stats.json").write_text(json.dumps(stats))
     assert_same(tmp_path, ref)
+
+
+def test_a_full_disk_while_writing_names_the_file_and_keeps_the_dataset(tmp_path, monkeypatch):
+    write(tmp_path, [2], seed=0, append=False).close()
+    ref = snapshot(tmp_path)
+
+    def full(self, table, *a, **k):
+        raise OSError("IOError: No space left on device")  # pyarrow's message, no errno or file
+
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", full)
+    w = LeRobotWriter.create(tmp_path, fps=10, robot_type="sim", features=FEATURES, append=True)
+    with pytest.raises(DatasetError, match=r"cannot write .*data/chunk-000/file-001\.parquet: .*No space left"):
+        with w:
+            w.add_frame({"observation.state": np.zeros(3), "action": np.zeros(2),
+                         "observation.images.cam": np.zeros((4, 4, 3), np.uint8)}, task="t")
+            w.save_episode()
+    monkeypatch.undo()
+    assert_same(tmp_path, ref)
+    write(tmp_path, [1], seed=2).close()  # lock released, temp removed
+    assert not list(tmp_path.rglob(".*.tmp"))

@@ -172,3 +172,15 @@ def test_run_state_round_trips_without_pickle(tmp_path):
     save_file({"x": torch.zeros(1)}, str(ck / ckpt.STATE_TENSORS))  # a tensor the JSON refers to is gone
     with pytest.raises(CheckpointError, match="missing"):
         ckpt.read_train_state(ck)
+
+
+def test_a_full_disk_while_checkpointing_names_the_checkpoint(tmp_path, monkeypatch):
+    from safetensors import SafetensorError
+
+    def full(*a, **k):
+        raise SafetensorError("Error while serializing: IoError(No space left on device (os error 28))")
+
+    monkeypatch.setattr(ckpt, "save_file", full)
+    with pytest.raises(CheckpointError, match=r"cannot write .*step-000001/model.safetensors: .*No space left"):
+        ckpt.write_checkpoint(tmp_path, "step-000001", {"w": torch.ones(2)}, {"model": {}}, None)
+    assert not (tmp_path / "checkpoints" / "step-000001").exists()

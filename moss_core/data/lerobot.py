@@ -499,10 +499,13 @@ class LeRobotWriter:
         columns["index"] = pa.array(start + frame_index)
         columns["task_index"] = pa.array(np.array([self._tasks[t] for t in self._frame_tasks], dtype=np.int64))
         table = pa.Table.from_pydict(columns, schema=self._schema)
-        if self._pq is None:
-            self._data_commit = atomic_path(self._data_path)
-            self._pq = pq.ParquetWriter(self._data_commit.__enter__(), self._schema)
-        self._pq.write_table(table)
+        try:
+            if self._pq is None:
+                self._data_commit = atomic_path(self._data_path)
+                self._pq = pq.ParquetWriter(self._data_commit.__enter__(), self._schema)
+            self._pq.write_table(table)
+        except (pa.ArrowException, OSError) as exc:
+            raise _write_error(self._data_path, exc) from None
         for k, s in ep_stats.items():
             self._stats[k] = self._stats[k].merge(s) if k in self._stats else s
         record: dict[str, Any] = {
@@ -537,7 +540,10 @@ class LeRobotWriter:
                 if not (self.root / "meta/info.json").exists():
                     atomic_write_bytes(self.root / "meta/info.json", _json_bytes(self.info))
                 return self.root
-            self._pq.close()
+            try:
+                self._pq.close()
+            except (pa.ArrowException, OSError) as exc:
+                raise _write_error(self._data_path, exc) from None
             commit, self._data_commit = self._data_commit, None
             commit.__exit__(None, None, None)  # fsync + rename: the data file is in place, not yet referenced
             ep_path = self.root / EPISODES_PATH.format(chunk_index=self._file_index // CHUNKS_SIZE,
@@ -586,6 +592,13 @@ class LeRobotWriter:
         self._drop_data_temp()
         self._closed = True
         self.release()
+
+
+def _write_error(path: Path, exc: BaseException) -> BaseException:
+    """An OSError that names its file stays as it is (the CLI prints FILE: reason); else a DatasetError naming ``path``."""
+    if isinstance(exc, OSError) and exc.filename:
+        return exc
+    return DatasetError(f"cannot write {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
 
 
 def _read_info(root: Path) -> dict[str, Any]:

@@ -106,16 +106,25 @@ def write_checkpoint(run_dir: Path, name: str, state_dict: dict[str, torch.Tenso
     parent = run_dir if name == "final" else run_dir / "checkpoints"
     final = parent / name
     with atomic_dir(final) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in state_dict.items()}, str(tmp / WEIGHTS),
-                  metadata={"format": "moss", "expert": str(config.get("model", {}).get("expert", ""))})
+        _save_tensors({k: v.detach().contiguous().cpu() for k, v in state_dict.items()}, tmp / WEIGHTS, final,
+                      metadata={"format": "moss", "expert": str(config.get("model", {}).get("expert", ""))})
         config = {**config, DIGEST_KEY: _sha256(tmp / WEIGHTS)}
         (tmp / CONFIG).write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
         if train_state is not None:
             tensors: dict[str, torch.Tensor] = {}
             tree = _encode(train_state, tensors, "")
-            save_file(tensors, str(tmp / STATE_TENSORS))
+            _save_tensors(tensors, tmp / STATE_TENSORS, final)
             (tmp / STATE_JSON).write_text(json.dumps(tree) + "\n")
     return final
+
+
+def _save_tensors(tensors: dict[str, torch.Tensor], path: Path, final: Path, metadata: dict[str, str] | None = None
+                  ) -> None:
+    """save_file, with a write failure (full disk, I/O error) as one CheckpointError naming the checkpoint."""
+    try:
+        save_file(tensors, str(path), metadata=metadata)
+    except SafetensorError as exc:
+        raise CheckpointError(f"cannot write {final / path.name}: {str(exc).splitlines()[0]}") from None
 
 
 def prune_checkpoints(run_dir: Path, keep: int) -> list[Path]:
