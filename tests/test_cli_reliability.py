@@ -23,7 +23,7 @@ MOSS = [sys.executable, "-m", "moss_core.cli"]
 
 
 def moss(*args, timeout=600):
-    return subprocess.run(MOSS + list(args), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(MOSS + list(args), capture_output=True, text=True, timeout=timeout, check=False)
 
 
 def one_error_line(res, needle):
@@ -59,9 +59,8 @@ def test_an_unwritable_out_fails_before_building(tmp_path):
     (OSError(errno.ENOSPC, "No space left on device", "/data/x.parquet"), "/data/x.parquet: No space left on device (the disk is full"),
 ])
 def test_os_errors_are_one_line_naming_the_file(exc, needle, capsys):
-    with pytest.raises(typer.Exit) as info:
-        with handled():
-            raise exc
+    with pytest.raises(typer.Exit) as info, handled():
+        raise exc
     assert info.value.exit_code == 2
     err = capsys.readouterr().err.strip()
     assert err == f"error: {needle}" or err.startswith(f"error: {needle}")
@@ -113,7 +112,7 @@ def test_entry_points_that_are_not_specs_fail_alone(tmp_path, monkeypatch):
 
 
 def test_ctrl_c_prints_how_to_resume(tmp_path, monkeypatch):
-    import moss_core.recipe.runner as runner
+    from moss_core.recipe import runner
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt

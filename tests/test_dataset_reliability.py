@@ -80,7 +80,7 @@ def test_a_kill_at_every_commit_point_keeps_the_committed_dataset(tmp_path, monk
         ref = snapshot(root)
         calls = [0]
 
-        def replace(a, b, k=k):
+        def replace(a, b, k=k, calls=calls):
             if calls[0] == k:
                 raise Killed(f"killed before rename {k} ({b})")
             calls[0] += 1
