@@ -7,10 +7,7 @@ from typing import List, Optional
 
 import typer
 
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=2)
+from moss_core.cli.errors import fail, handled
 
 
 def _quiet(verbose: bool) -> None:
@@ -25,7 +22,7 @@ def _check_task(task: str) -> None:
     if task not in TASKS:
         from moss_plugins.sim.env import unknown_task_message
 
-        _fail(unknown_task_message(task))
+        fail(unknown_task_message(task))
 
 
 def _progress():
@@ -52,9 +49,7 @@ def register(app: typer.Typer) -> None:
         _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
-        from moss_core.data.lerobot import DatasetError
-
+            fail(f"--episodes must be a positive int, got {episodes}")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:
@@ -69,15 +64,13 @@ def register(app: typer.Typer) -> None:
                     bar.advance(job)
                 bar.update(job, last=f"seed {rec['seed']}: {mark}  (expert {ok[0]}/{ok[1]})")
 
-            try:
+            with handled():
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
                               keep_failures=keep_failures, on_episode=tick)
-            except (DatasetError, KeyError, ValueError) as exc:
-                _fail(str(exc).strip("'\"").replace("pass append=True", "pass --append"))
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"
                    f"{res['attempts']}, failures {res['failures'] or '{}'}, next seed {res['next_seed']})")
         if res["written"] < episodes:
-            _fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
+            fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
 
     @app.command("eval")
     def eval_cmd(
@@ -100,18 +93,19 @@ def register(app: typer.Typer) -> None:
         _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
+            fail(f"--episodes must be a positive int, got {episodes}")
         if not checkpoint.exists():
-            _fail(f"checkpoint {checkpoint} does not exist")
+            fail(f"checkpoint {checkpoint} does not exist")
         from moss_core.policy import MossPolicy
         from moss_plugins.sim.evaluate import EvalWorkerError, evaluate
 
         try:  # in this process, before any worker starts: a broken checkpoint is one line, at once
-            policy = MossPolicy.from_checkpoint(checkpoint)
-        except (KeyError, ValueError, FileNotFoundError) as exc:
-            _fail(str(exc).strip("'\""))
+            with handled():
+                policy = MossPolicy.from_checkpoint(checkpoint)
+        except typer.Exit:
+            raise
         except Exception as exc:  # a corrupt file the loader does not name (safetensors, torch)
-            _fail(f"cannot load checkpoint {checkpoint}: {type(exc).__name__}: {exc}")
+            fail(f"cannot load checkpoint {checkpoint}: {type(exc).__name__}: {exc}")
         with _progress() as bar:
             job = bar.add_task(f"eval {task}", total=episodes, last="")
             ok = [0]
@@ -121,11 +115,9 @@ def register(app: typer.Typer) -> None:
                 bar.advance(job)
                 bar.update(job, last=f"{ok[0]}/{i + 1} ok" + ("" if rec["success"] else f", last: {rec['failure']}"))
 
-            try:
+            with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                modalities=modality, workers=workers, on_episode=tick, rerun=rerun)
-            except (KeyError, ValueError, FileNotFoundError, EvalWorkerError) as exc:
-                _fail(str(exc).strip("'\""))
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")
