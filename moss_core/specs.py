@@ -29,6 +29,35 @@ class SpecError(ValueError):
 
 
 @dataclass(frozen=True)
+class SensorRange:
+    """What a physical sensor can report: each channel saturates at +-saturation.
+
+    saturation: one bound for every channel, or one per channel (len == the modality's dim),
+                in ``units``; a real device clips there (an AnySkin unit, a joint torque sensor).
+    units:      the unit of the bound ("N", "N m"); equal to the modality's ``units`` when both are set.
+
+    Readings are clipped to [-saturation, +saturation] where a simulator produces them
+    (``moss_plugins.sim.sensors.adapter.saturate``), so training data looks like the device.
+    """
+
+    saturation: float | tuple[float, ...]
+    units: str = ""
+
+    def __post_init__(self) -> None:
+        values = self.saturation if isinstance(self.saturation, tuple) else (self.saturation,)
+        if not values or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 for v in values):
+            raise SpecError(f"SensorRange saturation must be a positive number or a tuple of them, got {self.saturation!r}")
+
+    def bounds(self, dim: int) -> tuple[float, ...]:
+        """Per-channel saturation, ``[dim]``."""
+        if isinstance(self.saturation, tuple):
+            if len(self.saturation) != dim:
+                raise SpecError(f"SensorRange has {len(self.saturation)} saturation values for dim {dim}")
+            return tuple(float(v) for v in self.saturation)
+        return (float(self.saturation),) * dim
+
+
+@dataclass(frozen=True)
 class ModalitySpec:
     """One physical sensing modality.
 
@@ -42,6 +71,8 @@ class ModalitySpec:
                 processor, never inside the model.
     sensors:    embodiment-family -> "module:attr" of a sensor adapter factory, imported
                 only when a simulator or robot asks for it (e.g. {"robosuite": "..."}).
+    range:      optional :class:`SensorRange`, the device's saturation (and its units); None
+                when the signal has no physical bound worth modelling.
     """
 
     name: str
@@ -53,11 +84,12 @@ class ModalitySpec:
     normalization: str = "mean_std"
     sensors: Mapping[str, str] = field(default_factory=dict)
     description: str = ""
+    range: SensorRange | None = None
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
             raise SpecError(f"modality name '{self.name}' must be a Python identifier")
-        if not isinstance(self.dim, int) or self.dim <= 0:
+        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim <= 0:
             raise SpecError(f"modality '{self.name}': dim must be a positive int, got {self.dim!r}")
         if self.channel_names is not None and len(self.channel_names) != self.dim:
             raise SpecError(
@@ -67,6 +99,15 @@ class ModalitySpec:
             raise SpecError(
                 f"modality '{self.name}': normalization '{self.normalization}' not in mean_std, min_max, identity"
             )
+        if self.range is not None:
+            if not isinstance(self.range, SensorRange):
+                raise SpecError(f"modality '{self.name}': range must be a SensorRange, got {type(self.range).__name__}")
+            try:
+                self.range.bounds(self.dim)
+            except SpecError as exc:
+                raise SpecError(f"modality '{self.name}': {exc}") from None
+            if self.range.units and self.units and self.range.units != self.units:
+                raise SpecError(f"modality '{self.name}': range units '{self.range.units}' differ from units '{self.units}'")
 
     @property
     def key(self) -> str:
@@ -101,6 +142,19 @@ class ModalitySpec:
         for part in attr.split("."):
             obj = getattr(obj, part)
         return obj
+
+
+def _positive_int(value: Any, where: str, key: str) -> int:
+    """A TOML dim/size: an integer > 0 (not a bool, float or string), else one line naming file and key."""
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise SpecError(f"{where}: {key} must be a positive integer, got {value!r}")
+    return value
+
+
+def _table(value: Any, where: str, key: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise SpecError(f"{where}: {key} must be a table, got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -155,33 +209,49 @@ class EmbodimentSpec:
             state = data["state"]
         except KeyError as exc:
             raise SpecError(f"{where}: missing required key {exc.args[0]!r} (need name, [action], [state])") from None
+        if not isinstance(name, str) or not name:
+            raise SpecError(f"{where}: name must be a non-empty string, got {name!r}")
+        dims = {}
         for section, table in (("action", action), ("state", state)):
+            table = _table(table, where, f"[{section}]")
             if "dim" not in table:
                 raise SpecError(f"{where}: [{section}] needs 'dim'")
+            dims[section] = _positive_int(table["dim"], where, f"[{section}] dim")
             names = table.get("names")
-            if names is not None and len(names) != table["dim"]:
+            if names is not None and len(names) != dims[section]:
                 raise SpecError(f"{where}: [{section}] has dim {table['dim']} but {len(names)} names")
         sensors = {}
-        for mod, table in data.get("sensors", {}).items():
+        for mod, table in _table(data.get("sensors", {}), where, "[sensors]").items():
+            table = _table(table, where, f"[sensors.{mod}]")
             if "dim" not in table:
                 raise SpecError(f"{where}: [sensors.{mod}] needs 'dim'")
             sensors[mod] = SensorSpec(
                 modality=mod,
-                dim=int(table["dim"]),
+                dim=_positive_int(table["dim"], where, f"[sensors.{mod}] dim"),
                 rate_hz=table.get("rate_hz"),
                 description=table.get("description", ""),
             )
+        cameras = []
+        for i, c in enumerate(data.get("cameras", [])):
+            c = _table(c, where, f"[[cameras]] #{i + 1}")
+            if "name" not in c:
+                raise SpecError(f"{where}: [[cameras]] #{i + 1} needs 'name'")
+            cameras.append(CameraSpec(c["name"], _positive_int(c.get("height"), where, f"[[cameras]] '{c['name']}' height"),
+                                      _positive_int(c.get("width"), where, f"[[cameras]] '{c['name']}' width")))
+        fps = data.get("fps", 20.0)
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+            raise SpecError(f"{where}: fps must be a positive number, got {fps!r}")
         return cls(
             name=name,
             action=ActionSpec(
-                dim=int(action["dim"]),
+                dim=dims["action"],
                 kind=action.get("kind", "absolute_joint_position"),
                 names=tuple(action["names"]) if "names" in action else None,
             ),
-            state=StateSpec(dim=int(state["dim"]), names=tuple(state["names"]) if "names" in state else None),
-            cameras=tuple(CameraSpec(c["name"], int(c["height"]), int(c["width"])) for c in data.get("cameras", [])),
+            state=StateSpec(dim=dims["state"], names=tuple(state["names"]) if "names" in state else None),
+            cameras=tuple(cameras),
             sensors=sensors,
-            fps=float(data.get("fps", 20.0)),
+            fps=float(fps),
             family=data.get("family", "real"),
             description=data.get("description", ""),
             source=source,
