@@ -1,0 +1,214 @@
+"""The ``paligemma`` backbone: pi0's prefix tokens h_t from camera frames and the task string.
+
+Axis alphabet: B batch, C cameras, P image tokens per camera ((image_size / patch)^2, 256 at
+224 px with 14 px patches), L language tokens (max_len, pi0: 48), V SigLIP width, Dh the
+language model's width (= the backbone's out_dim = pi0's cond_dim), S = C * P + L.
+
+    image tokens    multi_modal_projector(SigLIP(pi0_pixels(frame)))      [B, P, Dh] per camera
+    language tokens embed_tokens(ids) * sqrt(Dh)                          [B, L, Dh]
+    h_t             [camera 0 tokens, ..., camera C-1 tokens, language]   [B, S, Dh]
+    mask            True for image tokens and the prompt's ids, False for padding ids
+
+Exactly what PaliGemma hands its language model as ``inputs_embeds`` (and what pi0's
+``embed_prefix`` builds): the Gemma embedding scale sqrt(Dh) is applied to language tokens
+only; image tokens enter unscaled.  The language model itself is pi0's prefix member
+(``moss_core.experts.pi0.PI0Prefix``), not part of the backbone.
+
+The SigLIP tower is ``transformers``' own ``SiglipVisionModel``; the module imports without
+``transformers`` (the registry lists the backbone in a core install), building one needs the
+``[vlm]`` extra.  By default the backbone is frozen (``trainable=False``, LeRobot's
+``freeze_vision_encoder``): its parameters do not train and it runs without gradients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from moss_core.backbones import Backbone
+from moss_core.vlm.images import PI0_IMAGE_SIZE, pi0_pixels
+from moss_core.vlm.requirements import require
+from moss_core.vlm.tokenizer import PI0_MAX_TOKENS, PromptTokenizer
+
+
+@dataclass(frozen=True)
+class SiglipSize:
+    """SigLIP vision tower dimensions (V = width)."""
+
+    width: int = 1152
+    depth: int = 27
+    mlp_dim: int = 4304
+    num_heads: int = 16
+    patch_size: int = 14
+    image_size: int = PI0_IMAGE_SIZE
+    layer_norm_eps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.width % self.num_heads:
+            raise ValueError(f"SigLIP width {self.width} is not a multiple of num_heads {self.num_heads}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"SigLIP image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+
+    @property
+    def tokens(self) -> int:
+        """P, image tokens per camera."""
+        return (self.image_size // self.patch_size) ** 2
+
+
+#: PaliGemma's SigLIP So400m/14 at 224 px (pi0), and a reduced tower for CPU tests
+SIGLIP_SIZES = {
+    "full": SiglipSize(),
+    "small": SiglipSize(width=32, depth=2, mlp_dim=64, num_heads=2, patch_size=8, image_size=32),
+}
+#: PaliGemma's vocabulary (Gemma's 256k SentencePiece pieces + 1024 location + 128 segmentation tokens)
+PALIGEMMA_VOCAB = 257_152
+
+
+def siglip_config(size: SiglipSize):
+    """The ``transformers.SiglipVisionConfig`` of ``size`` (no pooling head: PaliGemma uses all tokens)."""
+    transformers = require("transformers", "the paligemma backbone's SigLIP tower")
+    return transformers.SiglipVisionConfig(
+        hidden_size=size.width, intermediate_size=size.mlp_dim, num_hidden_layers=size.depth,
+        num_attention_heads=size.num_heads, num_channels=3, image_size=size.image_size,
+        patch_size=size.patch_size, layer_norm_eps=size.layer_norm_eps, hidden_act="gelu_pytorch_tanh",
+        attention_dropout=0.0, vision_use_head=False,
+    )
+
+
+class PaliGemmaBackbone(Backbone):
+    """Camera frames + task string -> h_t [B, C * P + L, Dh], mask [B, C * P + L].
+
+    out_dim      Dh, the language model width (pi0 full: 2048); the projector's output and the
+                 embedding table's width.
+    tokenizer    path to PaliGemma's SentencePiece ``tokenizer.model`` (needed to run, not to build).
+    weights      a LeRobot pi0 checkpoint (file, shard index or folder): the vision tower,
+                 projector and token embedding are read from it and the tower's size with them
+                 (``size`` / ``vision`` are then only the fallback for what shapes cannot tell).
+    size         "full" (SigLIP So400m/14 at 224 px) or "small"; ``vision`` overrides fields of
+                 ``SiglipSize`` (width, depth, mlp_dim, num_heads, patch_size, image_size).
+    vocab_size   embedding rows (default PaliGemma's 257152, or the checkpoint's).
+    max_tokens   L (pi0: 48).  cameras: names (``observation.images.<name>``), default the
+                 embodiment's.  trainable: False freezes the whole backbone.
+    """
+
+    name = "paligemma"
+    input_keys = ("task",)
+
+    def __init__(self, out_dim: int, state_dim: int, embodiment=None, tokenizer: str | os.PathLike | None = None,
+                 weights: str | os.PathLike | None = None, size: str = "full", vision: dict[str, Any] | None = None,
+                 vocab_size: int | None = None, max_tokens: int = PI0_MAX_TOKENS,
+                 cameras: tuple[str, ...] | list[str] | None = None, trainable: bool = False):
+        super().__init__(out_dim, state_dim, embodiment)
+        from moss_core.vlm import conversion
+
+        if size not in SIGLIP_SIZES:
+            raise ValueError(f"paligemma backbone size '{size}' is not one of {', '.join(SIGLIP_SIZES)}")
+        fields = {f.name for f in dataclasses.fields(SiglipSize)}
+        unknown = sorted(set(vision or {}) - fields)
+        if unknown:
+            raise ValueError(f"paligemma vision option(s) {unknown} unknown; allowed: {', '.join(sorted(fields))}")
+        checkpoint = conversion.open_checkpoint(weights) if weights is not None else None
+        if checkpoint is not None:
+            vision_size, ckpt_vocab, width = conversion.infer_sizes(checkpoint, SIGLIP_SIZES[size], vision or {})
+            if width != out_dim:
+                raise ValueError(f"paligemma checkpoint {weights} embeds tokens at width {width}, the expert needs "
+                                 f"out_dim {out_dim} (its cond_dim)")
+            if vocab_size is not None and vocab_size != ckpt_vocab:
+                raise ValueError(f"paligemma vocab_size {vocab_size} disagrees with checkpoint {weights} ({ckpt_vocab})")
+            vocab_size = ckpt_vocab
+        else:
+            vision_size = dataclasses.replace(SIGLIP_SIZES[size], **(vision or {}))
+        if cameras is None:
+            cameras = tuple(c.name for c in embodiment.cameras) if embodiment is not None else ("agentview",)
+        if not cameras:
+            raise ValueError("paligemma backbone needs at least one camera")
+        transformers = require("transformers", "the paligemma backbone")
+        self.vision_size = vision_size
+        self.cameras = tuple(cameras)
+        self.max_tokens = max_tokens
+        self.trainable = trainable
+        self.vision_tower = transformers.SiglipVisionModel(siglip_config(vision_size))
+        self.multi_modal_projector = nn.Module()
+        self.multi_modal_projector.linear = nn.Linear(vision_size.width, out_dim)
+        self.embed_tokens = nn.Embedding(vocab_size or PALIGEMMA_VOCAB, out_dim)
+        self.tokenizer_path = None if tokenizer is None else Path(tokenizer)
+        self._tokenizer: PromptTokenizer | None = None
+        if tokenizer is not None:
+            self._tokenizer = PromptTokenizer(tokenizer, max_tokens)
+            if self._tokenizer.vocab_size > self.embed_tokens.num_embeddings:
+                raise ValueError(f"tokenizer {tokenizer} has {self._tokenizer.vocab_size} pieces, more than the "
+                                 f"{self.embed_tokens.num_embeddings} embedding rows")
+        if checkpoint is not None:
+            self.weights_report = conversion.load_into(self, checkpoint)
+        if not trainable:
+            self.requires_grad_(False)
+
+    @classmethod
+    def output_width(cls, weights: str | os.PathLike | None = None, **_: Any) -> int | None:
+        """Dh a checkpoint's embedding table fixes (None without ``weights``)."""
+        if weights is None:
+            return None
+        from moss_core.vlm import conversion
+
+        return conversion.embedding_width(conversion.open_checkpoint(weights))
+
+    @property
+    def tokens_per_camera(self) -> int:
+        return self.vision_size.tokens
+
+    @property
+    def embed_scale(self) -> float:
+        """Gemma's embedding scale sqrt(Dh), applied to language tokens only."""
+        return math.sqrt(self.out_dim)
+
+    def train(self, mode: bool = True) -> "PaliGemmaBackbone":
+        # a frozen VLM stays in eval mode (SigLIP has no dropout, but keep the contract)
+        return super().train(mode and self.trainable)
+
+    def embed_images(self, images: Tensor) -> Tensor:
+        """Camera frames [B, 3, h, w] in [0, 1] -> image tokens [B, P, Dh] (unscaled)."""
+        pixels = pi0_pixels(images.to(self.multi_modal_projector.linear.weight.dtype), self.vision_size.image_size)
+        hidden = self.vision_tower(pixel_values=pixels).last_hidden_state  # [B, P, V]
+        return self.multi_modal_projector.linear(hidden)
+
+    def embed_language(self, ids: Tensor) -> Tensor:
+        """Token ids [B, L] -> language tokens embed(ids) * sqrt(Dh) [B, L, Dh]."""
+        emb = self.embed_tokens(ids)
+        return emb * torch.tensor(self.embed_scale, dtype=emb.dtype, device=emb.device)
+
+    def tokenize(self, tasks: list[str], device=None) -> tuple[Tensor, Tensor]:
+        """Task strings -> ids [B, L], mask [B, L]."""
+        if self._tokenizer is None:
+            raise ValueError("paligemma backbone has no tokenizer: pass backbone option tokenizer=PATH "
+                             "(PaliGemma's SentencePiece tokenizer.model)")
+        return self._tokenizer(tasks, device)
+
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        with torch.set_grad_enabled(self.trainable and torch.is_grad_enabled()):
+            return self._prefix(batch)
+
+    def _prefix(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        keys = [f"observation.images.{cam}" for cam in self.cameras]
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise KeyError(f"paligemma backbone needs '{missing[0]}' in the batch (cameras: {', '.join(self.cameras)})")
+        B = batch[keys[0]].shape[0]
+        device = batch[keys[0]].device
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError("paligemma backbone needs 'task' (the prompt string) in the batch")
+        tasks = [tasks] * B if isinstance(tasks, str) else list(tasks)
+        if len(tasks) != B:
+            raise ValueError(f"paligemma backbone got {len(tasks)} task strings for a batch of {B}")
+        tokens = [self.embed_images(batch[k]) for k in keys]  # C x [B, P, Dh]
+        ids, text_mask = self.tokenize(tasks, device)
+        tokens.append(self.embed_language(ids))  # [B, L, Dh]
+        image_mask = torch.ones(B, len(keys) * self.tokens_per_camera, dtype=torch.bool, device=device)
+        return torch.cat(tokens, dim=1), torch.cat([image_mask, text_mask], dim=1)
