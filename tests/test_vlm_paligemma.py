@@ -16,12 +16,12 @@ from safetensors.torch import save_file
 transformers = pytest.importorskip("transformers", reason="the [vlm] extra (transformers) is part of [test]")
 spm = pytest.importorskip("sentencepiece", reason="the [vlm] extra (sentencepiece) is part of [test]")
 
-from moss_core.io import CheckpointError  # noqa: E402
-from moss_core.vlm import conversion  # noqa: E402
-from moss_core.vlm.images import pi0_pixels, resize_with_pad  # noqa: E402
-from moss_core.vlm.paligemma import PaliGemmaBackbone  # noqa: E402
-from moss_core.vlm.tokenizer import PromptTokenizer  # noqa: E402
-from tests.reference import pi0_reference as ref  # noqa: E402
+from moss_core.io import CheckpointError
+from moss_core.vlm import conversion
+from moss_core.vlm.images import pi0_pixels, resize_with_pad
+from moss_core.vlm.paligemma import PaliGemmaBackbone
+from moss_core.vlm.tokenizer import PromptTokenizer
+from tests.reference import pi0_reference as ref
 
 DIMS = {
     "prefix": dict(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8),

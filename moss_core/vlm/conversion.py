@@ -111,7 +111,7 @@ def open_checkpoint(path: str | os.PathLike) -> Checkpoint:
         if not f.exists():
             raise CheckpointError(f"checkpoint shard {f} does not exist")
         with safe_open(f, framework="pt") as h:
-            for k in h.keys():
+            for k in h.keys():  # noqa: SIM118 (a safetensors handle, not a dict)
                 where[_canonical(k)] = (f, k)
     return Checkpoint(path, where)
 
@@ -159,7 +159,7 @@ def embedding_width(ckpt: Checkpoint) -> int:
     return _need(ckpt, key, "the token embedding")[1]
 
 
-def infer_sizes(ckpt: Checkpoint, base: "SiglipSize", overrides: dict[str, Any]) -> tuple["SiglipSize", int, int]:
+def infer_sizes(ckpt: Checkpoint, base: SiglipSize, overrides: dict[str, Any]) -> tuple[SiglipSize, int, int]:
     """(SiglipSize, vocab_size, Dh) from tensor shapes; ``overrides`` fix what shapes cannot tell."""
     layout = detect_layout(ckpt)
     tower = LAYOUTS[layout]["vision_tower."] + "vision_model."
@@ -203,7 +203,7 @@ class BackboneLoadReport:
         return f"paligemma backbone from {self.path}: {self.loaded} tensors loaded, layout '{self.layout}'"
 
 
-def load_into(backbone: "PaliGemmaBackbone", ckpt: Checkpoint) -> BackboneLoadReport:
+def load_into(backbone: PaliGemmaBackbone, ckpt: Checkpoint) -> BackboneLoadReport:
     """Copy every backbone parameter from ``ckpt``; CheckpointError lists missing tensors or names a
     tensor whose shape disagrees (both shapes).  Buffers (SigLIP's position ids) are not stored."""
     layout = detect_layout(ckpt)
@@ -223,6 +223,6 @@ def load_into(backbone: "PaliGemmaBackbone", ckpt: Checkpoint) -> BackboneLoadRe
     return BackboneLoadReport(str(ckpt.path), layout, len(names))
 
 
-def backbone_tensors(backbone: "PaliGemmaBackbone", layout: str = "model_language_model") -> dict[str, torch.Tensor]:
+def backbone_tensors(backbone: PaliGemmaBackbone, layout: str = "model_language_model") -> dict[str, torch.Tensor]:
     """The backbone's parameters under their LeRobot pi0 keys (for writing a whole pi0 checkpoint)."""
     return {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in backbone.named_parameters()}

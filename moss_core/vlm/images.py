@@ -8,7 +8,6 @@ to [B, 3, 224, 224], then mapped to SigLIP's input range [-1, 1] by ``x * 2 - 1`
 
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor
 

@@ -168,7 +168,7 @@ class PaliGemmaBackbone(Backbone):
         """Gemma's embedding scale sqrt(Dh), applied to language tokens only."""
         return math.sqrt(self.out_dim)
 
-    def train(self, mode: bool = True) -> "PaliGemmaBackbone":
+    def train(self, mode: bool = True) -> PaliGemmaBackbone:
         # a frozen VLM stays in eval mode (SigLIP has no dropout, but keep the contract)
         return super().train(mode and self.trainable)
 
