@@ -161,6 +161,8 @@ class CachedBackbone(Backbone):
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         feats = batch["observation.vlm_features"]
+        if feats.dtype == torch.float16:  # stored compactly by `moss features`; computed in fp32
+            feats = feats.float()
         if feats.shape[-1] != self.feature_dim:
             raise ValueError(f"cached backbone expects features of width {self.feature_dim}, got {feats.shape[-1]}")
         mask = batch.get("observation.vlm_mask")

@@ -268,3 +268,41 @@ def test_entry_point_imports_without_transformers():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "pip install 'moss[vlm]'" in out and "transformers" in out
+
+
+def test_moss_features_stores_the_paligemma_prefix(checkpoint, tokenizer_model, tmp_path):
+    """`moss features --backbone paligemma`: the stored fp16 h_t is the backbone's prefix, frame by frame."""
+    import numpy as np
+    from typer.testing import CliRunner
+
+    from moss_core.cli.app import app
+    from moss_core.data.lerobot import LeRobotDataset, LeRobotWriter
+    from moss_core.features import FEATURES_KEY, MASK_KEY
+
+    _, folder = checkpoint
+    feats = {"observation.images.agentview": {"dtype": "image", "shape": [40, 40, 3]},
+             "observation.images.wrist": {"dtype": "image", "shape": [24, 40, 3]},
+             "observation.state": {"dtype": "float32", "shape": [9]}, "action": {"dtype": "float32", "shape": [7]}}
+    rng = np.random.default_rng(0)
+    root = tmp_path / "data"
+    with LeRobotWriter.create(root, 20, "robosuite_panda", feats) as w:
+        for e in range(2):
+            for _ in range(3):
+                w.add_frame({k: (rng.integers(0, 256, ft["shape"], dtype=np.uint8) if ft["dtype"] == "image"
+                                 else rng.normal(size=ft["shape"]).astype(np.float32)) for k, ft in feats.items()},
+                            PROMPTS[e])
+            w.save_episode()
+    options = ["--set", f"tokenizer={tokenizer_model}", "--set", f"weights={folder}", "--set", 'vision={"num_heads": 2}',
+               "--set", f"cameras={json.dumps(list(CAMERAS))}", "--set", f"max_tokens={MAX_TOKENS}"]
+    result = CliRunner().invoke(app, ["features", "-b", "paligemma", "-d", str(root), "--batch-size", "4", "-q", *options])
+    assert result.exit_code == 0, result.output
+    ds = LeRobotDataset(root)
+    S = len(CAMERAS) * 16 + MAX_TOKENS
+    assert ds.arrays[FEATURES_KEY].shape == (6, S, DIMS["prefix"]["width"]) and ds.arrays[FEATURES_KEY].dtype == np.float16
+    backbone = backbone_of(tokenizer_model, folder)
+    for i in (0, 4):
+        batch = {f"observation.images.{c}": torch.from_numpy(np.array(ds.image(f"observation.images.{c}", i))).permute(2, 0, 1)[None]
+                 .float() / 255.0 for c in CAMERAS}
+        h, mask = backbone({**batch, "task": [ds.task(i)]})
+        np.testing.assert_allclose(ds.arrays[FEATURES_KEY][i].astype(np.float32), h[0].numpy(), rtol=1e-3, atol=1e-2)
+        assert np.array_equal(ds.arrays[MASK_KEY][i], mask[0].numpy())

@@ -16,7 +16,7 @@ app = typer.Typer(
 from moss_core.cli import build as _build  # noqa: E402
 
 _build.register(app)
-for _name in ("train", "sim", "experiment"):
+for _name in ("train", "features", "sim", "experiment"):
     try:
         _mod = __import__(f"moss_core.cli.{_name}", fromlist=["register"])
     except ModuleNotFoundError as _exc:  # a command family not written yet
