@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -69,7 +70,7 @@ def test_features_equal_the_backbone_and_are_fp16(tmp_path):
     summary = compute_features(root, "image", {"channels": 8}, dim=16, batch_size=4,
                                progress=lambda done, total: calls.append((done, total)))
     assert summary["files"] == len(data_files(root)) == 2 and summary["frames"] == before.num_frames == 15
-    assert calls[-1] == (15, 15) and all(b >= a for (a, _), (b, _) in zip(calls, calls[1:]))
+    assert calls[-1] == (15, 15) and all(b >= a for (a, _), (b, _) in itertools.pairwise(calls))
     info = json.loads((root / "meta/info.json").read_text())
     S = 1 + 12 + 16  # state token + task words + a 4x4 grid per camera
     assert info["features"][FEATURES_KEY] == {"dtype": "float16", "shape": [S, 16], "names": None}

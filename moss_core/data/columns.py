@@ -77,11 +77,10 @@ def add_frame_columns(root: str | Path, features: Mapping[str, Mapping[str, Any]
         old = ds.info.get(STAMPS, {}).get(key)
         if key in ds.features and old is None:
             raise DatasetError(f"{root}: feature '{key}' is recorded data, not derived features; it is never replaced")
-        if old is not None and old != stamp:
-            if not replace:
-                raise DatasetError(
-                    f"{root}: '{key}' holds features of {_describe(old)}, not {_describe(stamp)}; "
-                    "pass replace to overwrite them")
+        if old is not None and old != stamp and not replace:
+            raise DatasetError(
+                f"{root}: '{key}' holds features of {_describe(old)}, not {_describe(stamp)}; "
+                "pass replace to overwrite them")
         if old == stamp and all(k in ds.features for k in feats):
             if advance:
                 advance(ds.num_frames)
