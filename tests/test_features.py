@@ -166,3 +166,12 @@ def test_cli_features_and_one_line_errors(tmp_path):
     assert no_dim.exit_code == 2 and "needs --dim" in no_dim.output
     unknown = runner.invoke(app, ["features", "-b", "nope", "-d", str(root), "--dim", "4", "-q"])
     assert unknown.exit_code == 2 and "nope" in unknown.output
+
+
+def test_a_second_writer_is_refused_while_features_run(tmp_path):
+    root = write_dataset(tmp_path / "d", sessions=(1,))
+    feats = {"x": {"dtype": "float16", "shape": [1], "names": None}}
+    with columns.writer_lock(root), pytest.raises(DatasetError, match="being written by another process"):
+        columns.add_frame_columns(root, feats, {"backbone": "zeros"}, lambda b: {"x": np.zeros(b.num_rows)}, [])
+    columns.add_frame_columns(root, feats, {"backbone": "zeros"}, lambda b: {"x": np.zeros(b.num_rows)}, [])
+    assert "x" in LeRobotDataset(root).features

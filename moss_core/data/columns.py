@@ -12,11 +12,16 @@ Resumable: each rewritten file carries the stamp in its parquet metadata, so a r
 killed skips the files it had finished.  Refusal: features already committed under another
 stamp (another backbone, another config) are not overwritten unless ``replace=True``.
 Memory: one batch of frames at a time (the new columns are never all in memory).
+One writer at a time: the whole run holds the dataset writer's advisory lock
+(``fcntl.flock`` on ``root/.moss-writer.lock``), so no episodes are appended meanwhile.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -35,6 +40,7 @@ from moss_core.data.lerobot import (
 )
 from moss_core.io import atomic_path, atomic_write_json
 
+LOCK_FILE = ".moss-writer.lock"  # the dataset writer's lock file
 STAMPS = "moss_derived"  # info.json: {feature key: stamp}
 FILE_STAMP = b"moss_derived"  # parquet schema metadata: json {feature key: stamp}
 
@@ -71,6 +77,31 @@ def add_frame_columns(root: str | Path, features: Mapping[str, Mapping[str, Any]
     """
     root = Path(root)
     feats = _normalise_features(features)
+    LeRobotDataset(root, keys=[])  # a dataset at all, before a lock file is made in the folder
+    with writer_lock(root):
+        return _add_locked(root, feats, stamp, compute, read, batch_size, replace, advance)
+
+
+@contextlib.contextmanager
+def writer_lock(root: Path):
+    """Hold the dataset's advisory writer lock (the one ``LeRobotWriter`` takes) or refuse."""
+    fd = os.open(root / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DatasetError(f"{root} is being written by another process (it holds {LOCK_FILE}); "
+                               "run again when it has finished") from None
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _add_locked(root: Path, feats: dict[str, dict[str, Any]], stamp: Mapping[str, Any], compute: Compute,
+                read: Iterable[str], batch_size: int, replace: bool,
+                advance: Callable[[int], None] | None) -> dict[str, int]:
     ds = LeRobotDataset(root, keys=[])  # the committed episodes; no feature is loaded
     stamp = dict(stamp)
     for key in feats:
