@@ -183,6 +183,10 @@ def test_pi0_whole_image_text_state_to_velocity_equals_reference(paligemma, chec
     with torch.no_grad():
         other = model.expert.velocity(model.observation({**batch, "task": PROMPTS[:2]}), x_t, t)
     assert not torch.allclose(other, ours, atol=1e-4)
+    # the checkpoint loads whole: what the expert leaves is exactly the backbone's, but pi0's unused LM heads
+    skipped = {k for group, keys in model.weights_report.unused.items() if group != "lm_head" for k in keys}
+    assert skipped == set(conversion.backbone_tensors(model.backbone)) and model.backbone.weights_report.loaded == len(skipped)
+    assert set(model.weights_report.unused) <= {"vision_tower", "multi_modal_projector", "embed_tokens", "lm_head"}
     # frozen by default: the backbone takes no gradient
     assert not any(p.requires_grad for p in model.backbone.parameters()) and not model.backbone.training
 

@@ -26,7 +26,6 @@ has 16; for any other width ``vision={"num_heads": N}`` must say it.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import re
@@ -36,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from moss_core.io import CheckpointError
+from moss_core.io import CheckpointError, resolve_safetensors
 
 if TYPE_CHECKING:
     from moss_core.vlm.paligemma import PaliGemmaBackbone, SiglipSize
@@ -51,7 +50,6 @@ LAYOUTS = {
                              "embed_tokens.": PG + "language_model.model.embed_tokens."},
 }
 SO400M_WIDTH, SO400M_HEADS = 1152, 16
-INDEX_NAME, SINGLE_NAME = "model.safetensors.index.json", "model.safetensors"
 
 
 @dataclass
@@ -76,40 +74,13 @@ class Checkpoint:
             return h.get_tensor(raw)
 
 
-def _files(path: Path) -> list[Path]:
-    def from_index(index: Path) -> list[Path]:
-        weight_map = json.loads(index.read_text()).get("weight_map")
-        if not isinstance(weight_map, dict):
-            raise CheckpointError(f"shard index {index} has no 'weight_map' object")
-        return [index.parent / name for name in sorted(set(weight_map.values()))]
-
-    if path.is_dir():
-        if (path / SINGLE_NAME).exists():
-            return [path / SINGLE_NAME]
-        if (path / INDEX_NAME).exists():
-            return from_index(path / INDEX_NAME)
-        files = sorted(path.glob("*.safetensors"))
-        if not files:
-            raise CheckpointError(f"no {SINGLE_NAME}, {INDEX_NAME} or *.safetensors in folder {path}")
-        return files
-    if path.name.endswith(".json") and path.exists():
-        return from_index(path)
-    if path.suffix == ".safetensors" and path.exists():
-        return [path]
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    raise CheckpointError(f"checkpoint must be a .safetensors file, a shard index .json or a folder, got {path}")
-
-
 def open_checkpoint(path: str | os.PathLike) -> Checkpoint:
     """Index a checkpoint's tensors without reading them."""
     from safetensors import safe_open
 
     path = Path(path)
     where: dict[str, tuple[Path, str]] = {}
-    for f in _files(path):
-        if not f.exists():
-            raise CheckpointError(f"checkpoint shard {f} does not exist")
+    for f in resolve_safetensors(path).files:
         with safe_open(f, framework="pt") as h:
             for k in h.keys():  # noqa: SIM118 (a safetensors handle, not a dict)
                 where[_canonical(k)] = (f, k)
