@@ -9,7 +9,7 @@ import pytest
 
 from moss_core.registry import REGISTRY
 from moss_core.specs import ModalitySpec
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 from moss_plugins.sim.testing import check_sensor_adapter, run_demonstration, sim_env
 
 

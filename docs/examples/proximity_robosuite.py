@@ -11,7 +11,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 MAX_RANGE = 0.3  # m: a beam that hits nothing nearer reads this (the device's saturation)
 BEAM_OFFSETS = np.array([[0.012, 0, 0], [-0.012, 0, 0], [0, 0.012, 0], [0, -0.012, 0]])  # m, eef frame

@@ -19,9 +19,7 @@ One writer at a time: the whole run holds the dataset writer's advisory lock
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
-import os
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -34,13 +32,13 @@ from moss_core.data.lerobot import (
     DATA_PATH,
     DatasetError,
     LeRobotDataset,
+    WriterLock,
     _arrow_type,
     _fixed_list_array,
     _normalise_features,
 )
 from moss_core.io import atomic_path, atomic_write_json
 
-LOCK_FILE = ".moss-writer.lock"  # the dataset writer's lock file
 STAMPS = "moss_derived"  # info.json: {feature key: stamp}
 FILE_STAMP = b"moss_derived"  # parquet schema metadata: json {feature key: stamp}
 
@@ -84,19 +82,12 @@ def add_frame_columns(root: str | Path, features: Mapping[str, Mapping[str, Any]
 
 @contextlib.contextmanager
 def writer_lock(root: Path):
-    """Hold the dataset's advisory writer lock (the one ``LeRobotWriter`` takes) or refuse."""
-    fd = os.open(root / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    """Hold the dataset writer's own advisory lock (``LeRobotWriter``'s) for the block, or refuse."""
+    lock = WriterLock(root)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise DatasetError(f"{root} is being written by another process (it holds {LOCK_FILE}); "
-                               "run again when it has finished") from None
         yield
     finally:
-        with contextlib.suppress(OSError):
-            fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
+        lock.release()
 
 
 def _add_locked(root: Path, feats: dict[str, dict[str, Any]], stamp: Mapping[str, Any], compute: Compute,

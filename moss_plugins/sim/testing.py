@@ -6,7 +6,7 @@ the plugin-author kit (the core side is :func:`moss_core.testing.check_modality`
 
 :func:`check_sensor_adapter` builds the task's robosuite scene, builds the modality's
 ``robosuite`` adapter on it and drives the adapter exactly as ``MossSimEnv`` does (built with
-the robosuite env, ``substep()`` before every physics substep when ``average_substeps`` is set,
+the robosuite env, ``substep()`` after every physics substep when ``average_substeps`` is set,
 ``reset()`` after every episode reset, ``read()`` after the reset and after every control
 step) while the task's scripted demonstrator runs one episode.  It checks, stopping at the
 first problem:
@@ -42,7 +42,7 @@ from moss_core.testing import reading_bounds
 # Where the simulator pieces live today; kept in one place so a move retargets one block.
 from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.experts import make_expert as make_demonstrator
-from moss_plugins.sim.sensing import SensorAdapter
+from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 FAMILY = "robosuite"
 RUNTIME_PACKAGE = "moss-testing"  # registry package name for specs registered for a test only
