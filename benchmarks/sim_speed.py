@@ -15,7 +15,7 @@ import time
 
 def _episodes(task: str, seeds: list[int]) -> tuple[int, float]:
     from moss_plugins.sim.env import MossSimEnv
-    from moss_plugins.sim.experts import run_expert
+    from moss_plugins.sim.demonstrators import run_expert
 
     env = MossSimEnv(task)
     t0 = time.perf_counter()

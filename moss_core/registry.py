@@ -1,11 +1,13 @@
 """The single door to everything moss knows by name.
 
-Four groups, each filled from the Python entry-point group of the same name:
+Five groups, each filled from the Python entry-point group of the same name:
 
     moss.modalities   -> ModalitySpec          (tactile, torque, force, wrench, ...)
     moss.embodiments  -> EmbodimentSpec        (franka, openarm_inspire, robosuite_panda, ...)
     moss.experts      -> ActionExpert subclass (gr00t_n15, pi0, ...)
     moss.backbones    -> Backbone subclass     (lowdim, image, cached, ...)
+    moss.commands     -> register(app: typer.Typer) adding a family of `moss` sub-commands
+                         (sim: collect/eval, experiment, ...)
 
 The built-ins register through the same entry points in ``pyproject.toml`` as a
 third-party package does, so nothing here knows any plugin by name.  Loading a
@@ -23,8 +25,9 @@ import importlib.metadata as md
 from dataclasses import dataclass, field
 from typing import Any
 
-GROUPS = ("modalities", "embodiments", "experts", "backbones")
-SINGULAR = {"modalities": "modality", "embodiments": "embodiment", "experts": "expert", "backbones": "backbone"}
+GROUPS = ("modalities", "embodiments", "experts", "backbones", "commands")
+SINGULAR = {"modalities": "modality", "embodiments": "embodiment", "experts": "expert", "backbones": "backbone",
+            "commands": "command plugin"}
 
 
 class RegistryError(Exception):
@@ -143,6 +146,16 @@ class Registry:
     def failures(self, group: str) -> list[Failure]:
         return list(self._load(group).failures.values())
 
+    def record_failure(self, group: str, name: str, error: BaseException) -> Failure:
+        """A registered object that loaded but failed when used (a command plugin whose
+        ``register(app)`` raised): from now on it is reported like an import failure."""
+        g = self._load(group)
+        entry = g.entries.pop(name, None) or self._runtime[group].pop(name, None)
+        package, target = (entry.package, entry.target) if entry is not None else ("<unknown>", "<unknown>")
+        failure = Failure(group, name, package, target, f"{type(error).__name__}: {error}")
+        g.failures[name] = failure
+        return failure
+
     def names(self, group: str) -> list[str]:
         return [e.name for e in self.entries(group)]
 
@@ -186,3 +199,7 @@ def get_expert(name: str):
 
 def get_backbone(name: str):
     return REGISTRY.get("backbones", name)
+
+
+def get_command_plugin(name: str):
+    return REGISTRY.get("commands", name)

@@ -76,7 +76,7 @@ def test_rerun_resumes_without_redoing_work(run):
 
 
 def test_quick_settings_override_single_keys_of_a_section(tmp_path):
-    from moss_core.experiment.runner import load_experiment
+    from moss_plugins.sim.experiment.runner import load_experiment
 
     full = load_experiment("recipes/sim_table1.toml", tmp_path / "full")
     quick = load_experiment("recipes/sim_table1.toml", tmp_path / "quick", quick=True)

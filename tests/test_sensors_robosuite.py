@@ -8,7 +8,7 @@ import pytest
 from moss_core.registry import REGISTRY
 from moss_core.specs import ModalitySpec
 from moss_plugins.sim.env import MossSimEnv
-from moss_plugins.sim.experts import make_expert
+from moss_plugins.sim.demonstrators import make_expert
 from moss_plugins.sim.sensing import SensorAdapter
 
 

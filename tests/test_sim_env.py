@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 import moss_plugins.sim  # noqa: F401  (registers moss/<Task>-v0)
 from moss_plugins.sim.env import MossSimEnv, make_task
-from moss_plugins.sim.experts import make_expert, run_expert
+from moss_plugins.sim.demonstrators import make_expert, run_expert
 from moss_plugins.sim.tasks import FAILURES, TASKS
 
 

@@ -1,8 +1,24 @@
-"""The `moss` command.  Each sub-command lives in its own module and registers itself here."""
+"""The `moss` command: the core commands, then every registered command plugin.
+
+The core owns ``build``, ``list`` and ``train`` (they need no simulator).  Every other
+command family comes from the ``moss.commands`` entry-point group of the registry: each
+entry is a ``register(app: typer.Typer)`` callable (moss's own ``collect``/``eval`` and
+``experiment`` register this way from ``moss_plugins.sim``).  A command plugin that fails to
+import, or whose ``register`` raises, is recorded as a registry failure: the other commands
+still work, ``moss list`` reports it, and a command it would have added is refused with one
+line naming the plugin and its error.
+"""
 
 from __future__ import annotations
 
+import sys
+
 import typer
+
+from moss_core.cli import build as _build
+from moss_core.cli import train as _train
+from moss_core.cli.errors import fail
+from moss_core.registry import REGISTRY, RegistryError
 
 app = typer.Typer(
     name="moss",
@@ -12,19 +28,43 @@ app = typer.Typer(
     add_completion=False,
 )
 
-# one module per command family; each exposes register(app)
-from moss_core.cli import build as _build  # noqa: E402
+CORE_COMMANDS = (_build.register, _train.register)
 
-_build.register(app)
-for _name in ("train", "sim", "experiment"):
+
+def register_commands(app: typer.Typer) -> None:
+    """Add the core commands, then each registered command plugin (a broken one is skipped and recorded)."""
+    for register in CORE_COMMANDS:
+        register(app)
     try:
-        _mod = __import__(f"moss_core.cli.{_name}", fromlist=["register"])
-    except ModuleNotFoundError as _exc:  # a command family not written yet
-        if _exc.name != f"moss_core.cli.{_name}":
-            raise
-        continue
-    _mod.register(app)
+        plugins = REGISTRY.entries("commands")
+    except RegistryError:  # e.g. two packages claiming one name: `moss list` reports it
+        return
+    for entry in plugins:
+        try:
+            if not callable(entry.obj):
+                raise TypeError(f"{entry.target} is not a register(app) callable")
+            entry.obj(app)
+        except Exception as exc:  # one broken command plugin must not take `moss` down
+            REGISTRY.record_failure("commands", entry.name, exc)
 
 
-def main() -> None:
-    app()
+def command_names(app: typer.Typer) -> set[str]:
+    return {info.name or typer.main.get_command_name(info.callback.__name__) for info in app.registered_commands}
+
+
+register_commands(app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else list(argv)
+    first = next((a for a in args if not a.startswith("-")), None)
+    if first is not None and first not in command_names(app):
+        try:
+            broken = REGISTRY.failures("commands")
+        except RegistryError as exc:
+            fail(str(exc))
+        if broken:
+            why = "; ".join(f"command plugin '{f.name}' from package {f.package} failed to load: {f.error}"
+                            for f in broken)
+            fail(f"unknown command '{first}' (known: {', '.join(sorted(command_names(app)))}); {why}")
+    app(args=args)

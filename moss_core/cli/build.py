@@ -59,9 +59,10 @@ def build(
 
 
 def list_cmd(
-    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones (default: all)"),
+    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones | commands "
+                                          "(default: all)"),
 ) -> None:
-    """Show every registered modality, embodiment, expert and backbone, and the package it came from."""
+    """Show every registered modality, embodiment, expert, backbone and command plugin, and its package."""
     from moss_core.registry import GROUPS, REGISTRY, SINGULAR, UnknownGroupError
 
     with handled():
@@ -94,5 +95,8 @@ def _details(group: str, obj) -> str:
         return f"sizes: {sizes}; flow: {flow}"
     if group == "backbones":
         return "reads: " + (", ".join(obj.input_keys) or "-")
+    if group == "commands":
+        doc = (getattr(obj, "__doc__", None) or "").strip()
+        return doc.splitlines()[0] if doc else ""
     return ""
 

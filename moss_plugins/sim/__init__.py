@@ -8,13 +8,18 @@ plugin entry points), so either
 
 Keyword arguments go to :class:`moss_plugins.sim.env.MossSimEnv` (``modalities=("proximity",)``
 adds a third-party modality, ``render=True`` adds ``observation.images.agentview``).
+
+Importing the package is cheap and needs no simulator: the ids point at the env by name, so
+robosuite loads only when an env is made.  That keeps ``moss`` (whose ``collect``/``eval``/
+``experiment`` commands live here) fast, and lets a core-only install (no ``[sim]`` extra)
+import it and say which extra to install.
 """
 
 from __future__ import annotations
 
-import gymnasium as gym
+import importlib.util
 
-TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe")
+TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe")  # == moss_plugins.sim.tasks.TASKS (tested)
 
 
 def gym_id(task: str) -> str:
@@ -22,9 +27,11 @@ def gym_id(task: str) -> str:
 
 
 def _register() -> None:
-    from moss_plugins.sim.tasks import TASKS
+    if importlib.util.find_spec("gymnasium") is None:  # core-only install: nothing to register with
+        return
+    import gymnasium as gym
 
-    for name, cls in TASKS.items():
+    for name in TASK_NAMES:
         if gym_id(name) not in gym.registry:
             gym.register(id=gym_id(name), entry_point="moss_plugins.sim.env:MossSimEnv",
                          kwargs={"task": name}, max_episode_steps=None, disable_env_checker=True)

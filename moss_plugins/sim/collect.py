@@ -47,7 +47,7 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
     """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}."""
     from moss_core.data.lerobot import LeRobotWriter
 
-    from moss_plugins.sim.experts import run_expert
+    from moss_plugins.sim.demonstrators import run_expert
 
     make_task(task)
     if episodes <= 0:

@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from moss_core.experiment.stats import wilson_interval
+from moss_plugins.sim.experiment.stats import wilson_interval
 
 EVAL_SEED = 1000
 

@@ -293,7 +293,7 @@ def run_experiment(exp: Experiment) -> Path:
 
 def collect_results(exp: Experiment):
     """Every results/<row>__s<seed>__<task>.json as EvalResult rows."""
-    from moss_core.experiment.report import EvalResult
+    from moss_plugins.sim.experiment.report import EvalResult
 
     experts = {v.name: v.expert for v in exp.variants}
     rows = []
@@ -311,8 +311,8 @@ def collect_results(exp: Experiment):
 
 def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
     """One Markdown report per [[tables]] entry, stitched into OUT/results.md (+ JSON, PNGs)."""
-    from moss_core.experiment.report import save_results
-    from moss_core.experiment.report import write_report as write_table
+    from moss_plugins.sim.experiment.report import save_results
+    from moss_plugins.sim.experiment.report import write_report as write_table
 
     rows = collect_results(exp)
     save_results(exp.out / "results.json", rows, {"experiment": exp.config.get("name", ""), "timings_s": timings})
@@ -345,7 +345,7 @@ def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
 def recording_figure(rrd: Path, out_dir: Path) -> Path:
     """The paper's two insight panels for one recorded episode: joint-2 torque (or the first
     channel of the first stream) measured vs predicted per re-plan, and attention z-scores."""
-    from moss_core.experiment.report import plot_traces
+    from moss_plugins.sim.experiment.report import plot_traces
     from moss_core.viz.rerun_recording import entities, read_series
 
     names = entities(rrd)
@@ -375,7 +375,7 @@ def decision_table(rows, decision: dict[str, Any]) -> str:
     episodes that reached the decision (success or the named wrong-decision failure), the
     share decided right, with Wilson 95 % intervals and a Fisher test against a reference row
     (Holm-corrected over the rows)."""
-    from moss_core.experiment.stats import fisher_exact, holm, wilson_interval
+    from moss_plugins.sim.experiment.stats import fisher_exact, holm, wilson_interval
 
     task, wrong = decision["task"], decision["wrong"]
     references = decision.get("reference", ["base"])

@@ -204,10 +204,10 @@ def success_rates(task: str, episodes: int, seed: int = 0, blind: bool = False) 
 
 
 def main(argv=None) -> None:
-    """python -m moss_plugins.sim.experts --episodes 50: expert and blind success per task."""
+    """python -m moss_plugins.sim.demonstrators --episodes 50: expert and blind success per task."""
     import argparse
 
-    from moss_core.experiment.stats import wilson_interval
+    from moss_plugins.sim.experiment.stats import wilson_interval
     from moss_plugins.sim.tasks import TASKS
 
     p = argparse.ArgumentParser(description=main.__doc__)

@@ -15,7 +15,7 @@ A cell is the rate pooled over seeds in percent with its Wilson 95% interval, "6
 marked ↑ / ↓ where it differs from the reference row (Fisher exact, Holm-corrected over every
 comparison in the table, adjusted p < alpha).
 
-    python -m moss_core.experiment.report results.json --reference base --out reports/sim
+    python -m moss_plugins.sim.experiment.report results.json --reference base --out reports/sim
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from moss_core.experiment.stats import Pooled, fisher_exact, holm, pool_seeds
+from moss_plugins.sim.experiment.stats import Pooled, fisher_exact, holm, pool_seeds
 
 FORMAT = "moss.results/1"
 AVERAGE = "Average"
@@ -420,7 +420,7 @@ def write_report(rows: Sequence[EvalResult], out_dir: str | Path, reference: str
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m moss_core.experiment.report", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m moss_plugins.sim.experiment.report", description=__doc__.split("\n")[0])
     ap.add_argument("results", type=Path, help="results JSON (moss.results/1)")
     ap.add_argument("--reference", default=None, help="variant every other row is tested against")
     ap.add_argument("--out", type=Path, default=Path("report"), help="output folder")

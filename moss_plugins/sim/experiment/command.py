@@ -10,6 +10,7 @@ from moss_core.cli.errors import handled
 
 
 def register(app: typer.Typer) -> None:
+    """experiment: the paper's tables re-run in simulation"""
     app.command("experiment")(experiment)
 
 
@@ -20,7 +21,7 @@ def experiment(
     workers: int = typer.Option(0, "--workers", help="parallel jobs (0: the config's)"),
 ) -> None:
     """Collect -> pretrain the base policy -> fine-tune every variant -> evaluate -> tables and plots."""
-    from moss_core.experiment.runner import ExperimentError, load_experiment, run_experiment
+    from moss_plugins.sim.experiment.runner import ExperimentError, load_experiment, run_experiment
 
     with handled(ExperimentError):
         exp = load_experiment(config, out, quick=quick)

@@ -31,6 +31,7 @@ def _progress():
 
 
 def register(app: typer.Typer) -> None:
+    """collect, eval: scripted demonstrations and closed-loop evaluation in robosuite"""
     @app.command("collect")
     def collect_cmd(
         task: str = typer.Option(..., "--task", help="SortByWeight | FragileGrasp | BoardWipe"),
