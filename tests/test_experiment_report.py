@@ -10,8 +10,11 @@ import pytest
 from PIL import Image
 from scipy import stats as sps
 
-from moss_plugins.sim.experiment.report import (AVERAGE, DOWN, UP, EvalResult, load_results, markdown, plot_traces,
-                                         save_results, summarise, summary_dict, write_report)
+from moss_plugins.sim.experiment.plots import plot_traces
+from moss_plugins.sim.experiment.report import write_report
+from moss_plugins.sim.experiment.results import EvalResult, load_results, save_results
+from moss_plugins.sim.experiment.summary import AVERAGE, DOWN, UP, summarise, summary_dict
+from moss_plugins.sim.experiment.tables import markdown
 from moss_plugins.sim.experiment.stats import compare_proportions, fisher_exact, holm, pool_seeds, wilson_interval
 
 
@@ -212,7 +215,6 @@ def test_bad_results_name_the_problem(tmp_path):
 
 def test_bars_at_zero_and_full_success_plot(tmp_path):
     """k = 0 and k = n: the Wilson bound equals the rate up to rounding; the plot must not fail."""
-    from moss_plugins.sim.experiment.report import EvalResult, write_report
 
     rows = [EvalResult("base", "gr00t_n15", t, 0, k, 50) for t, k in (("A", 0), ("B", 50), ("C", 3))]
     rows += [EvalResult("moss", "gr00t_n15", t, s, k, 50) for t, k in (("A", 0), ("B", 50), ("C", 49)) for s in (0, 1)]

@@ -1,8 +1,10 @@
-"""`moss experiment CONFIG --out DIR [--quick]`: the paper's tables in simulation, resumable."""
+"""`moss experiment CONFIG --out DIR [--quick]`: the paper's tables in simulation, resumable;
+`moss results RESULTS_JSON --out DIR`: the report of a results file on its own."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -10,8 +12,9 @@ from moss_core.cli.errors import handled
 
 
 def register(app: typer.Typer) -> None:
-    """experiment: the paper's tables re-run in simulation"""
+    """experiment, results: the paper's tables re-run in simulation"""
     app.command("experiment")(experiment)
+    app.command("results")(results)
 
 
 def experiment(
@@ -29,3 +32,22 @@ def experiment(
             exp.config["workers"] = workers
         report = run_experiment(exp)
     typer.echo(f"report: {report}")
+
+
+def results(
+    results_json: Path = typer.Argument(..., help="results JSON (moss.results/1)"),
+    reference: Optional[str] = typer.Option(None, "--reference", help="variant every other row is tested against"),
+    out: Path = typer.Option(Path("report"), "--out", "-o", help="output folder"),
+    title: str = typer.Option("Results", "--title"),
+    alpha: float = typer.Option(0.05, "--alpha", help="family-wise significance level (Holm)"),
+) -> None:
+    """Markdown tables, a JSON summary and a success plot from a results JSON."""
+    from moss_plugins.sim.experiment.report import write_report
+    from moss_plugins.sim.experiment.results import load_results
+
+    with handled():
+        rows, _ = load_results(results_json)
+        paths = write_report(rows, out, reference, title, alpha)
+    typer.echo(paths["markdown"].read_text())
+    for kind, path in paths.items():
+        typer.echo(f"{kind}: {path}")

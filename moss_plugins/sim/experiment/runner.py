@@ -25,6 +25,8 @@ from typing import Any, Callable
 
 from rich.console import Console
 
+from moss_core.io import atomic_write_json, atomic_write_text
+
 console = Console()
 
 KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "pretrain", "finetune", "eval", "experts",
@@ -117,8 +119,8 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
             raise ExperimentError(f"condition '{cond}' must be 'dead:<modality>' or 'zero:<modality>'")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "experiment.toml").write_text(path.read_text())  # the run's config, kept beside its results
-    (out / "experiment.resolved.json").write_text(json.dumps({"quick": quick, "config": cfg}, indent=2, default=str))
+    atomic_write_text(out / "experiment.toml", path.read_text())  # the run's config, kept beside its results
+    atomic_write_text(out / "experiment.resolved.json", json.dumps({"quick": quick, "config": cfg}, indent=2, default=str))
     return Experiment(cfg, out, variants)
 
 
@@ -149,7 +151,7 @@ def collect_job(tasks: list[str], episodes: int, seed: int, out: str) -> dict[st
             continue
         result = collect(task, episodes, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists())
         done[task] = summary[task] = result
-        done_file.write_text(json.dumps(done, indent=2, default=str))
+        atomic_write_text(done_file, json.dumps(done, indent=2, default=str))
     return summary
 
 
@@ -189,9 +191,7 @@ def eval_job(checkpoint: str, task: str, episodes: int, seed: int, n_action_step
         result = record_episode(policy, task, seed, rerun, n_action_steps, dead, zero)
     else:
         result = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero)
-    tmp = Path(out + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=str))
-    os.replace(tmp, out)
+    atomic_write_text(out, json.dumps(result, indent=2, default=str))
     return result
 
 
@@ -226,7 +226,7 @@ def run_experiment(exp: Experiment) -> Path:
         t0 = time.perf_counter()
         result = fn()
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-        (out / "timings.json").write_text(json.dumps(timings, indent=2))
+        atomic_write_json(out / "timings.json", timings)
         return result
 
     data = out / "data"
@@ -288,129 +288,6 @@ def run_experiment(exp: Experiment) -> Path:
     phase("evaluate", lambda: _run_parallel(jobs, exp.workers, "evaluate"))
 
     console.rule("report")
-    return phase("report", lambda: write_report(exp, timings))
+    from moss_plugins.sim.experiment.report import write_experiment_report
 
-
-def collect_results(exp: Experiment):
-    """Every results/<row>__s<seed>__<task>.json as EvalResult rows."""
-    from moss_plugins.sim.experiment.report import EvalResult
-
-    experts = {v.name: v.expert for v in exp.variants}
-    rows = []
-    for f in sorted((exp.out / "results").glob("*.json")):
-        row, seed, task = f.stem.split("__")
-        variant, _, cond = row.partition("@")
-        if variant not in experts:
-            continue
-        r = json.loads(f.read_text())
-        rows.append(EvalResult(variant=variant, expert=experts[variant], task=task, seed=int(seed[1:]),
-                               successes=int(r["successes"]), episodes=int(r["episodes"]),
-                               failures=dict(r.get("failures", {})), condition=cond.replace("-", ":", 1)))
-    return rows
-
-
-def write_report(exp: Experiment, timings: dict[str, float]) -> Path:
-    """One Markdown report per [[tables]] entry, stitched into OUT/results.md (+ JSON, PNGs)."""
-    from moss_plugins.sim.experiment.report import save_results
-    from moss_plugins.sim.experiment.report import write_report as write_table
-
-    rows = collect_results(exp)
-    save_results(exp.out / "results.json", rows, {"experiment": exp.config.get("name", ""), "timings_s": timings})
-    parts = [f"# {exp.config.get('name', 'experiment')}: results\n"]
-    for i, table in enumerate(exp.config.get("tables", [])):
-        wanted = [(r.partition("@")[0], r.partition("@")[2]) for r in table["rows"]]
-        subset = [r for r in rows if (r.variant, r.condition) in wanted]
-        if not subset:
-            continue
-        order = {key: k for k, key in enumerate(wanted)}
-        subset.sort(key=lambda r: (order[(r.variant, r.condition)], r.task, r.seed))
-        folder = exp.out / "tables" / f"{i}_{''.join(c if c.isalnum() else '_' for c in table['title'].lower())[:40]}"
-        paths = write_table(subset, folder, table.get("reference"), table["title"])
-        body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
-        parts.append(body)
-    for decision in exp.config.get("decisions", []):
-        parts.append(decision_table(rows, decision))
-    figures = [recording_figure(rrd, exp.out / "figures") for rrd in sorted((exp.out / "recordings").glob("*.rrd"))]
-    if figures:
-        parts.append("## Inside one episode (rerun recordings)\n\nMeasured signal against each re-plan's predicted "
-                     "future window, and the action tokens' attention mass on each stream (z-scored over the "
-                     "episode).\n\n" + "".join(f"![{f.stem}]({f.relative_to(exp.out)})\n" for f in figures))
-    parts.append("## Wall time per phase\n\n| phase | minutes |\n|---|---|\n"
-                 + "".join(f"| {k} | {v / 60:.1f} |\n" for k, v in timings.items()))
-    report = exp.out / "results.md"
-    report.write_text("\n".join(parts))
-    return report
-
-
-def recording_figure(rrd: Path, out_dir: Path) -> Path:
-    """The paper's two insight panels for one recorded episode: joint-2 torque (or the first
-    channel of the first stream) measured vs predicted per re-plan, and attention z-scores."""
-    from moss_plugins.sim.experiment.report import plot_traces
-    from moss_core.viz.rerun_recording import entities, read_series
-
-    names = entities(rrd)
-    streams = sorted({n.split("/")[2] for n in names if n.startswith("/attention_z/")})
-    m = "torque" if "torque" in streams else streams[0]
-    channel = "joint_2" if m == "torque" else None
-    from moss_core.registry import REGISTRY
-
-    spec = REGISTRY.get("modalities", m)
-    channels = list(spec.channel_names or [str(i) for i in range(spec.dim)])
-    column = channels.index(channel) if channel in channels else 0  # predictions hold channels in spec order
-    pick = f"physical/{m}/measured/{channels[column]}"
-    steps, values = read_series(rrd, pick)
-    predictions = []
-    for plan in sorted(n for n in names if n.startswith(f"/physical/{m}/predicted/plan_")):
-        ps, pv = read_series(rrd, plan)
-        predictions.append((ps, pv[:, column]))
-    attention = {s_: read_series(rrd, f"attention_z/{s_}/mean") for s_ in streams}
-    attention = {k: (v[0], v[1][:, 0]) for k, v in attention.items()}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return plot_traces(out_dir / f"{rrd.stem}.png", (steps, values[:, 0]), predictions, attention,
-                       label=f"{m} {pick.rsplit('/', 1)[-1]}", title=rrd.stem.replace("__", " on "))
-
-
-def decision_table(rows, decision: dict[str, Any]) -> str:
-    """The decision the hidden variable governs, isolated from execution failures: among the
-    episodes that reached the decision (success or the named wrong-decision failure), the
-    share decided right, with Wilson 95 % intervals and a Fisher test against a reference row
-    (Holm-corrected over the rows)."""
-    from moss_plugins.sim.experiment.stats import fisher_exact, holm, wilson_interval
-
-    task, wrong = decision["task"], decision["wrong"]
-    references = decision.get("reference", ["base"])
-    references = [references] if isinstance(references, str) else list(references)
-    counts: dict[tuple[str, str], list[int]] = {}
-    expert_of: dict[str, str] = {}
-    for r in rows:
-        if r.task != task:
-            continue
-        expert_of[r.variant] = r.expert
-        c = counts.setdefault((r.variant, r.condition), [0, 0])
-        c[0] += r.successes
-        c[1] += int(r.failures.get(wrong, 0))
-    ref_of = {expert_of[v]: v for v in references if v in expert_of}  # one reference row per expert
-    keys = list(counts)
-    tests = []
-    for k in keys:
-        ref = ref_of.get(expert_of[k[0]])
-        if ref is None or k == (ref, "") or not sum(counts[k]):
-            continue
-        right, n = counts[k][0], sum(counts[k])
-        tests.append((k, fisher_exact(right, n, counts[(ref, "")][0], sum(counts[(ref, "")]))))
-    adjusted = dict(zip([k for k, _ in tests], holm([p for _, p in tests])[0])) if tests else {}
-    ref = " / ".join(f"`{v}`" for v in ref_of.values())
-    lines = [f"## Decision accuracy on {task} (the hidden variable's decision)\n",
-             f"Among episodes that reached the decision (success or `{wrong}`): the share decided right. "
-             f"Chance is 50 %. p: Fisher exact vs the reference row of the same expert ({ref}), "
-             f"Holm-corrected over {len(tests)} rows; * p < 0.05.\n",
-             "| Variant | Condition | right / decided | % [95 % CI] | p (Holm) |", "| --- | --- | ---: | ---: | ---: |"]
-    for k in keys:
-        right, wrong_n = counts[k]
-        n = right + wrong_n
-        lo, hi = wilson_interval(right, n) if n else (0.0, 1.0)
-        p = adjusted.get(k)
-        mark = "" if p is None else f"{p:.3g}" + (" *" if p < 0.05 else "")
-        lines.append(f"| {k[0]} | {k[1] or '—'} | {right} / {n} | {100 * right / max(n, 1):.1f} "
-                     f"[{100 * lo:.1f}, {100 * hi:.1f}] | {mark} |")
-    return "\n".join(lines) + "\n"
+    return phase("report", lambda: write_experiment_report(exp, timings))
