@@ -68,6 +68,22 @@ proxbot = EmbodimentSpec.from_dict({
 """
 
 
+COMMANDS = """
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    \"\"\"hello: greets from a third-party package\"\"\"
+    @app.command("hello")
+    def hello(name: str = typer.Option("world", "--name")) -> None:
+        typer.echo(f"hello {name} from a command plugin")
+
+
+def register_raises(app: typer.Typer) -> None:
+    raise RuntimeError("gpu driver missing")
+"""
+
+
 @pytest.fixture(scope="module")
 def plugins(tmp_path_factory):
     root = tmp_path_factory.mktemp("plugins")
@@ -79,7 +95,13 @@ def plugins(tmp_path_factory):
                          "raise RuntimeError('sonar driver missing')\n")
     dup = make_plugin(root, "moss-dup", "moss_dup", {"moss.modalities": {"proximity": "moss_dup:proximity"}},
                       "from moss_core import ModalitySpec\nproximity = ModalitySpec(name='proximity', dim=4)\n")
+    commands = make_plugin(root, "moss-hello", "moss_hello", {"moss.commands": {"hello": "moss_hello:register"}}, COMMANDS)
+    broken_commands = make_plugin(root, "moss-badcmd", "moss_badcmd",
+                                  {"moss.commands": {"badimport": "moss_badcmd.missing:register",
+                                                     "badregister": "moss_badcmd:register_raises"}}, COMMANDS)
     return {
+        "commands": install([commands], root / "site_commands"),
+        "broken_commands": install([commands, broken_commands], root / "site_broken_commands"),
         "good": install([good], root / "site_good"),
         "broken": install([good, broken], root / "site_broken"),
         "dup": install([good, dup], root / "site_dup"),
@@ -116,10 +138,45 @@ def test_two_packages_claiming_one_name_is_a_clear_error(plugins):
     assert "moss-dup" in line and "moss-proximity" in line
 
 
+def test_command_plugin_adds_a_command_and_is_listed(plugins):
+    r = run_moss("hello", "--name", "moss", pythonpath=plugins["commands"])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "hello moss from a command plugin"
+    r = run_moss("list", "commands", pythonpath=plugins["commands"])
+    assert r.returncode == 0, r.stderr
+    assert "moss-hello" in r.stdout and "greets from a third-party package" in r.stdout
+    assert "sim" in r.stdout and "experiment" in r.stdout  # moss's own command plugins, same group
+    r = run_moss("--help")
+    assert "hello" not in r.stdout and "collect" in r.stdout
+
+
+def test_broken_command_plugins_fail_in_isolation(plugins):
+    site = plugins["broken_commands"]
+    r = run_moss("hello", pythonpath=site)  # the healthy plugin still works
+    assert r.returncode == 0 and "hello world" in r.stdout, r.stderr
+    r = run_moss("build", "--embodiment", "franka", "--modalities", "torque", pythonpath=site)
+    assert r.returncode == 0, r.stderr
+    r = run_moss("list", "commands", pythonpath=site)
+    assert r.returncode == 1
+    assert "command plugin 'badimport' from package moss-badcmd failed to load: ModuleNotFoundError" in r.stdout
+    assert "command plugin 'badregister' from package moss-badcmd failed to load: RuntimeError: gpu driver missing" in r.stdout
+    r = run_moss("frobnicate", pythonpath=site)  # a command a broken plugin may have meant to add
+    assert r.returncode == 2
+    line = r.stderr.strip()
+    assert line.count("\n") == 0 and line.startswith("error: unknown command 'frobnicate'")
+    assert "'badregister' from package moss-badcmd failed to load: RuntimeError: gpu driver missing" in line
+
+
+def _known(group: str) -> str:
+    from moss_core.registry import REGISTRY
+
+    return ", ".join(REGISTRY.names(group))  # whatever modality plugins are installed beside moss
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
-        (["build", "--modalities", "tactil"], "unknown modality 'tactil'; known modalities: force, tactile, torque, wrench (did you mean 'tactile'?)"),
+        (["build", "--modalities", "tactil"], f"unknown modality 'tactil'; known modalities: {_known('modalities')} (did you mean 'tactile'?)"),
         (["build", "--embodiment", "frank"], "did you mean 'franka'?"),
         (["build", "--expert", "groot"], "unknown expert 'groot'"),
         (["build", "--embodiment", "franka", "--modalities", "force"], "embodiment 'franka' has no sensor for modality 'force'"),

@@ -57,6 +57,15 @@ register_commands(app)
 
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else list(argv)
+    try:
+        refuse_commands_of_broken_plugins(args)
+    except typer.Exit as exc:  # raised outside typer's own handling
+        raise SystemExit(exc.exit_code) from None
+    app(args=args)
+
+
+def refuse_commands_of_broken_plugins(args: list[str]) -> None:
+    """An unknown command while a command plugin failed: one line naming the plugin and its error."""
     first = next((a for a in args if not a.startswith("-")), None)
     if first is not None and first not in command_names(app):
         try:
@@ -67,4 +76,3 @@ def main(argv: list[str] | None = None) -> None:
             why = "; ".join(f"command plugin '{f.name}' from package {f.package} failed to load: {f.error}"
                             for f in broken)
             fail(f"unknown command '{first}' (known: {', '.join(sorted(command_names(app)))}); {why}")
-    app(args=args)
