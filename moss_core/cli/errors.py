@@ -7,11 +7,13 @@ import sys
 
 import typer
 
+from moss_core.extras import MissingExtraError
 from moss_core.registry import RegistryError
 from moss_core.specs import SpecError
 
 #: exception types whose message is already a complete, user-facing sentence
-USER_ERRORS: tuple[type[BaseException], ...] = (RegistryError, SpecError, ValueError, FileNotFoundError, KeyError)
+USER_ERRORS: tuple[type[BaseException], ...] = (RegistryError, SpecError, ValueError, FileNotFoundError, KeyError,
+                                                MissingExtraError)
 
 
 def fail(message: str, code: int = 2) -> None:

@@ -30,7 +30,10 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-import rerun as rr
+
+from moss_core.extras import require
+
+rr = require("rerun", "moss_core.viz (rerun recordings)")  # the [viz] extra; one line when it is missing
 
 EVENT_LEVELS = {
     "success": rr.TextLogLevel.INFO,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
 import typer
+
+from moss_core.extras import MissingExtraError, require_extra
+from moss_core.io import atomic_write_json
 
 
 def _fail(msg: str) -> None:
@@ -15,6 +17,10 @@ def _fail(msg: str) -> None:
 
 
 def _check_task(task: str) -> None:
+    try:
+        require_extra("sim", "the simulation suite")
+    except MissingExtraError as exc:
+        _fail(str(exc))
     from moss_plugins.sim.tasks import TASKS
 
     if task not in TASKS:
@@ -122,10 +128,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  {reason or 'unknown'}: {count}")
         res["checkpoint"] = str(checkpoint)
         if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_name(f".{out.name}.tmp")
-            tmp.write_text(json.dumps(res, indent=2))
-            tmp.replace(out)
+            atomic_write_json(out, res)
             typer.echo(f"results written to {out}")
         if rerun is not None:
             from moss_core.policy import MossPolicy

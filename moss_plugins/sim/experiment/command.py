@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from moss_core.cli.errors import handled
+from moss_core.extras import require_extra
 
 
 def register(app: typer.Typer) -> None:
@@ -27,6 +28,8 @@ def experiment(
     from moss_plugins.sim.experiment.runner import ExperimentError, load_experiment, run_experiment
 
     with handled(ExperimentError):
+        require_extra("sim", "moss experiment")
+        require_extra("viz", "moss experiment")
         exp = load_experiment(config, out, quick=quick)
         if workers:
             exp.config["workers"] = workers
@@ -46,6 +49,7 @@ def results(
     from moss_plugins.sim.experiment.results import load_results
 
     with handled():
+        require_extra("viz", "moss results")
         rows, _ = load_results(results_json)
         paths = write_report(rows, out, reference, title, alpha)
     typer.echo(paths["markdown"].read_text())
