@@ -328,15 +328,3 @@ class MossModel(nn.Module):
         if attn is not None:
             attn = [a / n for a in attn]
         return SampleOutput(x[..., : self.config.action_dim], fut, attn, self.member_names)
-
-    # -- weights -----------------------------------------------------------------------------
-    def save_pretrained(self, out_dir) -> None:
-        from moss_core.weights import save_model
-
-        save_model(self, out_dir)
-
-    @classmethod
-    def from_pretrained(cls, path) -> "MossModel":
-        from moss_core.weights import load_model
-
-        return load_model(path)

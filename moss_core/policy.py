@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from moss_core.data.normalize import Normalizer
-from moss_core.recipe import checkpoint as ckpt
+from moss_core.io import CheckpointError
+from moss_core.model_files import load_model_files, read_model_files
 
 
 @dataclass
@@ -52,19 +53,14 @@ class MossPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any) -> "MossPolicy":
         """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir."""
-        from moss_core.builder import build_from_config
-        from moss_core.model import MossConfig
-
-        state, config, ck = ckpt.read_checkpoint(path)
-        if "processor" not in config:
-            raise ckpt.CheckpointError(f"{ck}/config.json has no 'processor' (normalisation stats); not a moss train checkpoint")
-        model = build_from_config(MossConfig.from_dict(config["model"]))
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ckpt.CheckpointError(f"{ck}: weights do not match config: missing {sorted(missing)[:4]}, "
-                                       f"unexpected {sorted(unexpected)[:4]}")
-        seed = int(config.get("recipe", {}).get("seed", 0))
-        return cls(model, Normalizer.from_dict(config["processor"]), device=device, seed=seed, source=ck, **kwargs)
+        files = read_model_files(path)
+        if "processor" not in files.config:
+            raise CheckpointError(f"{files.folder}/config.json has no 'processor' (normalisation stats); "
+                                  "not a moss train checkpoint")
+        model = load_model_files(files)
+        seed = int(files.config.get("recipe", {}).get("seed", 0))
+        return cls(model, Normalizer.from_dict(files.config["processor"]), device=device, seed=seed,
+                   source=files.folder, **kwargs)
 
     def reset(self) -> None:
         """Start of an episode: forget the past windows, restart the sampling noise."""

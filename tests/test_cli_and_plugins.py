@@ -203,13 +203,13 @@ def test_build_out_writes_loadable_model(tmp_path):
     assert r.returncode == 0, r.stderr
     from safetensors import safe_open
 
-    from moss_core.model import MossModel
+    from moss_core.model_files import load_model
 
     with safe_open(str(tmp_path / "m" / "model.safetensors"), "pt") as f:
         keys = list(f.keys())
     assert any(k.startswith("expert.") for k in keys)
     assert any(k.startswith("streams.tactile.") for k in keys) and any(k.startswith("streams.torque.") for k in keys)
-    model = MossModel.from_pretrained(tmp_path / "m")
+    model = load_model(tmp_path / "m")
     assert model.config.embodiment == "franka" and model.config.modalities == ("tactile", "torque")
 
 

@@ -12,6 +12,7 @@ import torch
 
 from moss_core.builder import build_policy, example_batch
 from moss_core.model import MossModel
+from moss_core.model_files import load_model, save_model
 
 EXPERTS = ["tiny", "gr00t_n15", "pi0"]
 
@@ -90,8 +91,8 @@ def test_state_dict_keys_separate_parts_and_round_trip(expert_name, tmp_path):
     prefixes = {k.split(".")[0] for k in model.state_dict()}
     assert prefixes == {"expert", "streams", "backbone"}
     assert {k.split(".")[1] for k in model.state_dict() if k.startswith("streams.")} == {"tactile", "torque"}
-    model.save_pretrained(tmp_path)
-    again = MossModel.from_pretrained(tmp_path)
+    save_model(model, tmp_path)
+    again = load_model(tmp_path)
     a, b = model.state_dict(), again.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     batch = example_batch(model, 2, generator=torch.Generator().manual_seed(0))

@@ -7,7 +7,7 @@ import torch
 from moss_core.builder import build_policy, example_batch
 from moss_core.checkpoints.gr00t import save_gr00t_n15
 from moss_core.checkpoints.pi0 import save_pi0
-from moss_core.model import MossModel
+from moss_core.model_files import load_model, save_model
 from moss_core.registry import REGISTRY
 
 SAVERS = {
@@ -47,8 +47,8 @@ def test_weights_with_streams_save_and_reload_bit_identical(checkpoint, tmp_path
     name, reference, path = checkpoint
     model = build_policy("robosuite_panda", ["tactile", "torque"], expert=name, weights=path,
                          backbone_kwargs={"env_dim": 6})
-    model.save_pretrained(tmp_path / "moss")
-    again = MossModel.from_pretrained(tmp_path / "moss")
+    save_model(model, tmp_path / "moss")
+    again = load_model(tmp_path / "moss")
     ref_state = reference.state_dict()
     got = {k[len("expert."):]: v for k, v in again.state_dict().items() if k.startswith("expert.")}
     assert got.keys() == ref_state.keys() and all(torch.equal(got[k], ref_state[k]) for k in got)

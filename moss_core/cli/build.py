@@ -37,6 +37,7 @@ def build(
     import torch
 
     from moss_core.builder import build_from_config, build_policy, make_config
+    from moss_core.model_files import save_model
     from moss_core.report import model_table
 
     with handled():
@@ -54,7 +55,7 @@ def build(
                                   if weights is not None else None))
         if out is not None:
             with console.status(f"writing {out}..."):
-                model.save_pretrained(out)
+                save_model(model, out)
             console.print(f"wrote {out / 'config.json'} and {out / 'model.safetensors'}")
 
 

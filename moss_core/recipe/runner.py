@@ -33,6 +33,8 @@ from moss_core.data.normalize import Normalizer
 from moss_core.data.order import batch_indices, dropout_mask
 from moss_core.data.validate import check_keys, check_shapes, check_finite
 from moss_core.data.windows import ENV_KEY, WindowedDataset
+from moss_core.io import CheckpointError
+from moss_core.model_files import load_parts, read_model_files
 from moss_core.recipe import checkpoint as ckpt
 from moss_core.recipe import distributed as dist_
 from moss_core.recipe.schema import Recipe, RecipeError, apply_overrides, load_recipe, recipe_from_dict
@@ -117,22 +119,10 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
 
 def load_init(model: torch.nn.Module, path: str | Path) -> list[str]:
     """Load only ``expert.`` and ``backbone.`` tensors of a checkpoint (a base run's, typically)."""
-    state, _, ck = ckpt.read_checkpoint(path)
-    own = model.state_dict()
-    take = {k: v for k, v in state.items() if k.startswith(("expert.", "backbone."))}
-    wanted = [k for k in own if k.startswith(("expert.", "backbone."))]
-    missing = [k for k in wanted if k not in take]
-    if missing:
-        raise ckpt.CheckpointError(f"init_from {ck}: lacks {len(missing)} expert/backbone tensors, e.g. {missing[:4]}")
-    bad = [k for k in take if k in own and own[k].shape != take[k].shape]
-    if bad:
-        k = bad[0]
-        raise ckpt.CheckpointError(
-            f"init_from {ck}: tensor '{k}' has shape {list(take[k].shape)}, this model {list(own[k].shape)} "
-            "(different expert size or embodiment?)"
-        )
-    model.load_state_dict({k: v for k, v in take.items() if k in own}, strict=False)
-    return sorted(take)
+    try:
+        return load_parts(model, path, ("expert.", "backbone."))
+    except CheckpointError as exc:
+        raise CheckpointError(f"init_from {exc}") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,8 +243,7 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
     model = prep.model
     step = 0
     if state is not None:  # the step checkpoint the state came from (never a stale final/)
-        sd, _, _ = ckpt.read_checkpoint(ckpt.latest_checkpoint(out))
-        model.load_state_dict(sd, strict=True)
+        model.load_state_dict(read_model_files(ckpt.latest_checkpoint(out)).state, strict=True)
         step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
     model.to(ctx.device).train()
@@ -326,8 +315,8 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
         if step >= total and ctx.is_main:
             # the last step checkpoint, without optimiser state (a resumed, extended run
             # replaces the final/ of its shorter self)
-            sd, cfg, _ = ckpt.read_checkpoint(ckpt.latest_checkpoint(out))
-            ckpt.write_checkpoint(out, "final", sd, cfg, None)
+            last = read_model_files(ckpt.latest_checkpoint(out))
+            ckpt.write_checkpoint(out, "final", last.state, last.config, None)
         dist_.barrier(ctx)
         if on_end is not None:
             on_end(model)
