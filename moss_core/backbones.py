@@ -9,24 +9,63 @@ their mask [B, S].  Dh is the expert's ``cond_dim``.  Built-ins:
     cached : frozen VLM features stored per frame in the dataset (GR00T N1.5 keeps its VLM
              frozen), so MoSS training never runs the VLM.
 
-A real VLM plugs in through the same interface (``moss.backbones`` entry point).
+A real VLM plugs in through the same interface (``moss.backbones`` entry point).  A backbone
+says what it reads, so the data path (recipe runner, ``MossPolicy``, ``example_batch``) needs no
+edit for a new one:
+
+    configure(features, embodiment, kwargs)  classmethod: its options completed from a dataset's
+                                             features (e.g. ``env_dim`` from the feature shape)
+    inputs()                                 the per-frame keys it reads beyond ``observation.state``
+                                             and ``task``, each a :class:`BackboneInput`
 """
 
 from __future__ import annotations
 
+import math
 import re
 import zlib
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
 
 import torch
 from torch import Tensor, nn
 
 
+INPUT_KINDS = ("vector", "image", "raw")
+
+
+@dataclass(frozen=True)
+class BackboneInput:
+    """One per-frame dataset key a backbone reads, and how the data path delivers it.
+
+    kind:   "vector" float features at frame t, normalised (mean_std) -> [B, *shape]
+            "image"  a camera frame, uint8 [h, w, 3] in the dataset -> [B, 3, h, w] float in [0, 1]
+            "raw"    stored per frame and passed through as is (cached VLM features, masks)
+    shape:  per-frame shape in the batch; -1 marks a token axis of any length (S)
+    required: a dataset (or an observation) without it is an error; else it is used when present
+    """
+
+    key: str
+    kind: str = "vector"
+    shape: tuple[int, ...] = ()
+    required: bool = True
+
+    def __post_init__(self) -> None:
+        if self.kind not in INPUT_KINDS:
+            raise ValueError(f"backbone input '{self.key}': kind '{self.kind}' is not one of {', '.join(INPUT_KINDS)}")
+
+
+def feature_size(features: Mapping[str, Mapping[str, Any]], key: str) -> int:
+    """Number of values per frame of a dataset feature (``info.json`` "shape")."""
+    return int(math.prod(features[key]["shape"]))
+
+
 class Backbone(nn.Module):
-    """Base class.  Subclasses set ``name`` and ``input_keys`` and implement forward."""
+    """Base class.  Subclasses set ``name`` and ``input_keys``, implement ``forward`` and, where
+    they read more than state and task, ``inputs`` (and ``configure`` for options a dataset fixes)."""
 
     name: ClassVar[str] = ""
-    #: batch keys the backbone reads (the data pipeline checks they exist)
+    #: every batch key the backbone may read (shown by `moss list backbones`)
     input_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, out_dim: int, state_dim: int, embodiment=None, **kwargs: Any):
@@ -36,6 +75,16 @@ class Backbone(nn.Module):
         if kwargs:
             raise TypeError(f"{type(self).__name__} got unknown option(s) {sorted(kwargs)}")
         self.out_dim, self.state_dim = out_dim, state_dim
+
+    @classmethod
+    def configure(cls, features: Mapping[str, Mapping[str, Any]], embodiment, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+        """The backbone's options for a dataset with these ``features`` (its ``meta/info.json``
+        "features"); options already in ``kwargs`` win.  Default: ``kwargs`` unchanged."""
+        return dict(kwargs)
+
+    def inputs(self) -> tuple[BackboneInput, ...]:
+        """The per-frame keys this (configured) backbone reads besides ``observation.state`` and ``task``."""
+        return ()
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         """batch -> (h_t [B, S, Dh], mask [B, S] bool)"""
@@ -98,6 +147,18 @@ class LowDimBackbone(Backbone):
         if env_dim > 0:
             self.scene = nn.Sequential(nn.Linear(env_dim, hidden), nn.GELU(), nn.Linear(hidden, scene_tokens * out_dim))
 
+    ENV_KEY: ClassVar[str] = "observation.environment_state"
+
+    @classmethod
+    def configure(cls, features, embodiment, kwargs):
+        out = dict(kwargs)
+        if cls.ENV_KEY in features:  # visible scene features, when the dataset has them
+            out.setdefault("env_dim", feature_size(features, cls.ENV_KEY))
+        return out
+
+    def inputs(self) -> tuple[BackboneInput, ...]:
+        return (BackboneInput(self.ENV_KEY, "vector", (self.env_dim,)),) if self.env_dim > 0 else ()
+
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         state = batch["observation.state"]
         tokens, valid = self.common(batch, state.device)
@@ -132,6 +193,11 @@ class ImageBackbone(Backbone):
         )
         self.proj = nn.Linear(channels, out_dim)
         self.camera = nn.Parameter(torch.randn(len(self.cameras), 16, out_dim) * 0.02)
+        sizes = {c.name: (c.height, c.width) for c in embodiment.cameras} if embodiment is not None else {}
+        self.frame_sizes = {c: sizes.get(c, (64, 64)) for c in self.cameras}
+
+    def inputs(self) -> tuple[BackboneInput, ...]:
+        return tuple(BackboneInput(f"observation.images.{c}", "image", (3, *self.frame_sizes[c])) for c in self.cameras)
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         state = batch["observation.state"]
@@ -152,12 +218,23 @@ class CachedBackbone(Backbone):
     ``observation.vlm_mask`` [B, S].  A linear map is added only when Dv != Dh."""
 
     name = "cached"
-    input_keys = ("observation.vlm_features",)
+    input_keys = ("observation.vlm_features", "observation.vlm_mask")
 
     def __init__(self, out_dim: int, state_dim: int, embodiment=None, feature_dim: int | None = None):
         super().__init__(out_dim, state_dim, embodiment)
         self.feature_dim = feature_dim or out_dim
         self.proj = nn.Identity() if self.feature_dim == out_dim else nn.Linear(self.feature_dim, out_dim)
+
+    @classmethod
+    def configure(cls, features, embodiment, kwargs):
+        out = dict(kwargs)
+        if "observation.vlm_features" in features:
+            out.setdefault("feature_dim", int(features["observation.vlm_features"]["shape"][-1]))
+        return out
+
+    def inputs(self) -> tuple[BackboneInput, ...]:
+        return (BackboneInput("observation.vlm_features", "raw", (-1, self.feature_dim)),
+                BackboneInput("observation.vlm_mask", "raw", (-1,), required=False))
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         feats = batch["observation.vlm_features"]

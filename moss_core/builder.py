@@ -149,17 +149,12 @@ def example_batch(model: MossModel, batch_size: int = 1, context_tokens: int = 2
         "action_is_pad": torch.zeros(B, H, dtype=torch.bool, device=dev),
         "task": ["pick up the object"] * B,
     }
-    env_dim = cfg.backbone_kwargs.get("env_dim", 0)
-    if cfg.backbone == "lowdim" and env_dim:
-        batch["observation.environment_state"] = rand(B, env_dim)
-    if cfg.backbone == "cached":
-        width = cfg.backbone_kwargs.get("feature_dim") or model.expert.config.cond_dim
-        batch["observation.vlm_features"] = rand(B, context_tokens, width)
-        batch["observation.vlm_mask"] = torch.ones(B, context_tokens, dtype=torch.bool, device=dev)
-    if cfg.backbone == "image":
-        emb = resolve_embodiment(cfg.embodiment)
-        for cam in emb.cameras:
-            batch[f"observation.images.{cam.name}"] = rand(B, 3, cam.height, cam.width)
+    for inp in model.backbone.inputs():  # whatever the backbone reads, at the shapes it declares
+        shape = tuple(context_tokens if n == -1 else n for n in inp.shape)
+        if inp.key.endswith("_mask") and inp.kind == "raw":
+            batch[inp.key] = torch.ones(B, *shape, dtype=torch.bool, device=dev)
+        else:
+            batch[inp.key] = rand(B, *shape)
     for m, d in zip(cfg.modalities, cfg.modality_dims):
         key = f"observation.{m}"
         batch[f"{key}.past"], batch[f"{key}.future"] = rand(B, H, d), rand(B, H, d)

@@ -88,16 +88,18 @@ class MossPolicy:
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))[None]  # noqa: E731
         raw: dict[str, Any] = {"observation.state": t(obs["observation.state"]), "task": [str(obs.get("task", ""))]}
         cfg = self.model.config
-        if cfg.backbone == "lowdim" and cfg.backbone_kwargs.get("env_dim"):
-            if "observation.environment_state" not in obs:
-                raise KeyError("this policy's lowdim backbone needs 'observation.environment_state'")
-            raw["observation.environment_state"] = t(obs["observation.environment_state"])
-        for k, v in obs.items():
-            if k.startswith("observation.images.") or k in ("observation.vlm_features", "observation.vlm_mask"):
-                x = torch.as_tensor(np.asarray(v))[None]
-                if k.startswith("observation.images.") and x.dtype == torch.uint8:
-                    x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
-                raw[k] = x
+        for inp in self.model.backbone.inputs():  # what the backbone declares it reads
+            if inp.key not in obs:
+                if inp.required:
+                    raise KeyError(f"this policy's {cfg.backbone} backbone needs '{inp.key}'")
+                continue
+            if inp.kind == "vector":
+                raw[inp.key] = t(obs[inp.key])
+                continue
+            x = torch.as_tensor(np.asarray(obs[inp.key]))[None]
+            if inp.kind == "image" and x.dtype == torch.uint8:
+                x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
+            raw[inp.key] = x
         for m in self.modalities:
             key = f"observation.{m}"
             if key not in obs:

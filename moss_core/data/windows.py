@@ -39,7 +39,8 @@ class WindowedDataset:
 
     modalities: physical modality names m (dataset keys ``observation.<m>``).
     images:     camera keys (``observation.images.<cam>``) to return as [B, 3, h, w] in [0, 1].
-    use_env:    return ``observation.environment_state`` (lowdim backbone).
+    vectors:    float keys returned at frame t as [B, d] (a backbone's vector inputs).
+    use_env:    also return ``observation.environment_state`` (same as listing it in ``vectors``).
     """
 
     dataset: LeRobotDataset
@@ -47,8 +48,11 @@ class WindowedDataset:
     modalities: list[str]
     images: list[str] = field(default_factory=list)
     use_env: bool = False
+    vectors: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if self.use_env and ENV_KEY not in self.vectors:
+            self.vectors = [*self.vectors, ENV_KEY]
         if self.horizon < 1:
             raise DatasetError(f"horizon must be >= 1, got {self.horizon}")
         bounds = self.dataset.episode_bounds()  # [E, 2]
@@ -82,8 +86,8 @@ class WindowedDataset:
                 out[f"{key}.{name}"] = torch.from_numpy(arrays[key][rows].astype(np.float32))
                 out[f"{key}.{name}_is_pad"] = torch.from_numpy(pad)
             out[f"{key}.present"] = torch.ones(len(t), dtype=torch.bool)
-        if self.use_env:
-            out[ENV_KEY] = torch.from_numpy(arrays[ENV_KEY][t].astype(np.float32))
+        for key in self.vectors:
+            out[key] = torch.from_numpy(arrays[key][t].astype(np.float32))
         for cam in self.images:
             imgs = np.stack([self.dataset.image(cam, int(i)) for i in t])  # [B, h, w, c] uint8
             out[cam] = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0

@@ -32,7 +32,7 @@ from moss_core.data.lerobot import DatasetError, LeRobotDataset
 from moss_core.data.normalize import Normalizer
 from moss_core.data.order import batch_indices, dropout_mask
 from moss_core.data.validate import check_keys, check_shapes, check_finite
-from moss_core.data.windows import ENV_KEY, WindowedDataset
+from moss_core.data.windows import WindowedDataset
 from moss_core.io import CheckpointError
 from moss_core.model_files import load_parts, read_model_files
 from moss_core.recipe import checkpoint as ckpt
@@ -41,7 +41,6 @@ from moss_core.recipe.schema import Recipe, RecipeError, apply_overrides, load_r
 
 RUN_FILE = "run.json"
 METRICS = "metrics.jsonl"
-CACHED_KEYS = ("observation.vlm_features", "observation.vlm_mask")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -58,11 +57,11 @@ class Prepared:
     frame_keys: list[str]
 
 
-def processor_modes(model_config, specs: Mapping[str, Any], use_env: bool) -> dict[str, str]:
-    """Normalisation per feature: state/action/env mean_std, modality m its spec's mode."""
+def processor_modes(model_config, specs: Mapping[str, Any], vectors: list[str]) -> dict[str, str]:
+    """Normalisation per feature: state/action and the backbone's vector inputs mean_std, modality m its spec's mode."""
     modes = {"observation.state": "mean_std", "action": "mean_std"}
-    if use_env:
-        modes[ENV_KEY] = "mean_std"
+    for key in vectors:
+        modes[key] = "mean_std"
     for m in model_config.modalities:
         modes[f"observation.{m}"] = specs[m].normalization
     return modes
@@ -77,30 +76,16 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     modalities = [] if recipe.variant == "base" else list(recipe.modalities)
     for m in modalities:
         REGISTRY.get("modalities", m)  # unknown modality: registry error with the known ones
+    backbone_cls = REGISTRY.get("backbones", recipe.backbone)
     info_path = root / "meta/info.json"
     if not info_path.exists():
         raise DatasetError(f"{root} is not a LeRobot dataset: meta/info.json is missing")
     features = json.loads(info_path.read_text())["features"]  # keys and shapes checked before loading
-    use_env = recipe.backbone == "lowdim" and ENV_KEY in features
-    images = []
-    if recipe.backbone == "image":
-        cams = recipe.backbone_kwargs.get("cameras") or [c.name for c in emb.cameras]
-        images = [f"observation.images.{c}" for c in cams]
-    frame_keys = list(CACHED_KEYS) if recipe.backbone == "cached" else []
     need = ["observation.state", "action"] + [f"observation.{m}" for m in modalities]
-    need += ([ENV_KEY] if use_env else []) + images + [k for k in frame_keys if k != "observation.vlm_mask"]
     check_keys(features, need, root)
     check_shapes(features, emb, modalities)
-    frame_keys = [k for k in frame_keys if k in features]
-    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need])
-    check_finite(ds, need)
-    if len(ds) == 0:
-        raise DatasetError(f"dataset {root} has no frames")
-    backbone_kwargs = dict(recipe.backbone_kwargs)
-    if use_env:
-        backbone_kwargs.setdefault("env_dim", int(np.prod(features[ENV_KEY]["shape"])))
-    if recipe.backbone == "cached" and "observation.vlm_features" in features:
-        backbone_kwargs.setdefault("feature_dim", int(features["observation.vlm_features"]["shape"][-1]))
+    # the backbone configures itself from the features (e.g. env_dim) and says what else it reads
+    backbone_kwargs = backbone_cls.configure(features, emb, recipe.backbone_kwargs)
     torch.manual_seed(recipe.seed)  # identical initial weights for a seed (and on every rank)
     model = build_policy(
         embodiment=recipe.embodiment, modalities=modalities, expert=recipe.expert, size=recipe.size,
@@ -108,12 +93,23 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
         expert_overrides=dict(recipe.expert_overrides) or None,
     )
+    inputs = model.backbone.inputs()
+    check_keys(features, [i.key for i in inputs if i.required], root)
+    present = [i for i in inputs if i.key in features]
+    vectors = [i.key for i in present if i.kind == "vector"]
+    images = [i.key for i in present if i.kind == "image"]
+    frame_keys = [i.key for i in present if i.kind == "raw"]
+    need += [i.key for i in present if i.required]
+    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need])
+    check_finite(ds, need)
+    if len(ds) == 0:
+        raise DatasetError(f"dataset {root} has no frames")
     if recipe.init_from:
         load_init(model, recipe.init_from)
     specs = {m: REGISTRY.get("modalities", m) for m in model.config.modalities}
-    normalizer = Normalizer.from_dataset(ds, processor_modes(model.config, specs, use_env))
+    normalizer = Normalizer.from_dataset(ds, processor_modes(model.config, specs, vectors))
     windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),
-                              images=images, use_env=use_env)
+                              images=images, vectors=vectors)
     return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys)
 
 
