@@ -18,18 +18,18 @@ base run's ``expert.`` and ``backbone.`` for ``init_from``).  A run folder resol
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from moss_core.builder import build_from_config
 from moss_core.io import CheckpointError, atomic_path, atomic_write_text
 from moss_core.model import MossConfig, MossModel
-from moss_core.recipe.checkpoint import resolve_checkpoint
+from moss_core.recipe.checkpoint import read_checkpoint, resolve_checkpoint
+from moss_core.recipe.checkpoint import read_config as read_checkpoint_config
 
 CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
 
@@ -68,23 +68,20 @@ def model_folder(path: str | Path) -> Path:
     p = Path(path)
     if p.is_file() and p.name == CONFIG_NAME:
         p = p.parent
-    try:
-        return resolve_checkpoint(p)
-    except ValueError as exc:  # recipe.checkpoint's own error type until it shares moss_core.io's
-        raise CheckpointError(str(exc)) from None
+    return resolve_checkpoint(p)
 
 
 def read_config(path: str | Path) -> MossConfig:
     """The MossConfig of a model folder, run checkpoint or run dir (config.json only; no weights read)."""
-    folder = model_folder(path)
-    data = json.loads((folder / CONFIG_NAME).read_text())
+    data = read_checkpoint_config(model_folder(path))
     return MossConfig.from_dict(data.get("model", data))
 
 
 def read_model_files(path: str | Path, map_location: str = "cpu") -> ModelFiles:
-    folder = model_folder(path)
-    config = json.loads((folder / CONFIG_NAME).read_text())
-    return ModelFiles(folder, config, load_file(str(folder / WEIGHTS_NAME), device=map_location))
+    """Both files of a model folder, run checkpoint or run dir; a corrupt, truncated or non-finite
+    file is refused by name (``moss_core.recipe.checkpoint.read_checkpoint`` checks the bytes)."""
+    state, config, folder = read_checkpoint(model_folder(path), map_location)
+    return ModelFiles(folder, config, state)
 
 
 def load_model_files(files: ModelFiles) -> MossModel:

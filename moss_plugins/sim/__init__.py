@@ -19,6 +19,10 @@ from __future__ import annotations
 
 import importlib.util
 
+from moss_plugins.sim import verbosity
+
+verbosity.install()  # before robosuite's first import: its per-env INFO / WARNING lines only with --verbose
+
 TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe")  # == moss_plugins.sim.tasks.TASKS (tested)
 
 

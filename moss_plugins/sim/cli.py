@@ -7,26 +7,28 @@ from typing import List, Optional
 
 import typer
 
+from moss_core.cli.errors import fail, handled
 from moss_core.extras import MissingExtraError, require_extra
 from moss_core.io import atomic_write_json
 
 
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=2)
+def _quiet(verbose: bool) -> None:
+    from moss_plugins.sim.verbosity import set_verbose
+
+    set_verbose(verbose)
 
 
 def _check_task(task: str) -> None:
     try:
         require_extra("sim", "the simulation suite")
     except MissingExtraError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     from moss_plugins.sim.tasks import TASKS
 
     if task not in TASKS:
         from moss_plugins.sim.env import unknown_task_message
 
-        _fail(unknown_task_message(task))
+        fail(unknown_task_message(task))
 
 
 def _progress():
@@ -48,13 +50,13 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
+        verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
+        _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
-        from moss_core.data.lerobot import DatasetError
-
+            fail(f"--episodes must be a positive int, got {episodes}")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:
@@ -69,15 +71,13 @@ def register(app: typer.Typer) -> None:
                     bar.advance(job)
                 bar.update(job, last=f"seed {rec['seed']}: {mark}  (expert {ok[0]}/{ok[1]})")
 
-            try:
+            with handled():
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
                               keep_failures=keep_failures, on_episode=tick)
-            except (DatasetError, KeyError, ValueError) as exc:
-                _fail(str(exc).strip("'\"").replace("pass append=True", "pass --append"))
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"
                    f"{res['attempts']}, failures {res['failures'] or '{}'}, next seed {res['next_seed']})")
         if res["written"] < episodes:
-            _fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
+            fail(f"only {res['written']} of {episodes} episodes succeeded within {res['attempts']} attempts")
 
     @app.command("eval")
     def eval_cmd(
@@ -90,17 +90,29 @@ def register(app: typer.Typer) -> None:
         dead: List[str] = typer.Option([], "--dead", help="sensor treated as failed (stream masked, reading zeroed)"),
         zero: List[str] = typer.Option([], "--zero", help="sensor whose reading is zeroed (stream kept)"),
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
-        rerun: Optional[Path] = typer.Option(None, "--rerun", help="also record the first episode (seed --seed) "
-                                             "to this .rrd: signals, predicted futures, attention, events"),
+        rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
+                                             "is evaluated to this .rrd: signals, predicted futures, attention, events"),
+        modality: List[str] = typer.Option([], "--modality", help="extra registered modality for the env to observe "
+                                           "(the checkpoint's embodiment and streams are always there)"),
+        verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
+        _quiet(verbose)
         _check_task(task)
         if episodes <= 0:
-            _fail(f"--episodes must be a positive int, got {episodes}")
+            fail(f"--episodes must be a positive int, got {episodes}")
         if not checkpoint.exists():
-            _fail(f"checkpoint {checkpoint} does not exist")
-        from moss_plugins.sim.evaluate import evaluate
+            fail(f"checkpoint {checkpoint} does not exist")
+        from moss_core.policy import MossPolicy
+        from moss_plugins.sim.evaluate import EvalWorkerError, evaluate
 
+        try:  # in this process, before any worker starts: a broken checkpoint is one line, at once
+            with handled():
+                policy = MossPolicy.from_checkpoint(checkpoint)
+        except typer.Exit:
+            raise
+        except Exception as exc:  # a corrupt file the loader does not name (safetensors, torch)
+            fail(f"cannot load checkpoint {checkpoint}: {type(exc).__name__}: {exc}")
         with _progress() as bar:
             job = bar.add_task(f"eval {task}", total=episodes, last="")
             ok = [0]
@@ -110,17 +122,9 @@ def register(app: typer.Typer) -> None:
                 bar.advance(job)
                 bar.update(job, last=f"{ok[0]}/{i + 1} ok" + ("" if rec["success"] else f", last: {rec['failure']}"))
 
-            try:
-                if workers > 1:
-                    policy = str(checkpoint)
-                else:
-                    from moss_core.policy import MossPolicy
-
-                    policy = MossPolicy.from_checkpoint(checkpoint)
+            with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
-                               workers=workers, on_episode=tick)
-            except (KeyError, ValueError, FileNotFoundError) as exc:
-                _fail(str(exc).strip("'\""))
+                               modalities=modality, workers=workers, on_episode=tick, rerun=rerun)
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")
@@ -131,9 +135,6 @@ def register(app: typer.Typer) -> None:
             atomic_write_json(out, res)
             typer.echo(f"results written to {out}")
         if rerun is not None:
-            from moss_core.policy import MossPolicy
-            from moss_plugins.sim.recording import record_episode
-
-            rec = record_episode(MossPolicy.from_checkpoint(checkpoint), task, seed, rerun, n_action_steps, dead, zero)
+            rec = res["per_episode"][0]
             typer.echo(f"recording of seed {seed} ({'success' if rec['success'] else rec['failure']}) written to "
                        f"{rerun}; open it with: rerun {rerun}")

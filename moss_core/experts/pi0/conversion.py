@@ -35,16 +35,16 @@ import json
 import os
 import re
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 
-from moss_core.experts.gemma import VARIANTS, GemmaConfig
-from moss_core.experts.pi0 import PI0, PI0Config
+from moss_core.experts.pi0.config import VARIANTS, GemmaConfig, PI0Config
+from moss_core.io import CheckpointError, atomic_write_json, resolve_safetensors, write_sharded
 
 ROOT = "model.paligemma_with_expert."
 EXPERT = ROOT + "gemma_expert.model."
@@ -54,12 +54,6 @@ LM_LAYOUTS = {
 }
 DEFAULT_LAYOUT = "model_language_model"
 PROJECTIONS = ("state_proj", "action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "action_out_proj")
-INDEX_NAME = "model.safetensors.index.json"
-SINGLE_NAME = "model.safetensors"
-
-
-class CheckpointError(ValueError):
-    """A pi0 checkpoint that does not fit: the message names the tensors and shapes."""
 
 
 @dataclass
@@ -122,27 +116,9 @@ class _Tensors:
     """Lazy view of a (possibly sharded) safetensors checkpoint: normalised key -> shard."""
 
     def __init__(self, path: str | os.PathLike):
-        path = Path(path)
-        if path.is_dir():
-            if (path / SINGLE_NAME).exists():
-                files = [path / SINGLE_NAME]
-            elif (path / INDEX_NAME).exists():
-                files = self._from_index(path / INDEX_NAME)
-            else:
-                files = sorted(path.glob("*.safetensors"))
-                if not files:
-                    raise CheckpointError(f"no {SINGLE_NAME}, {INDEX_NAME} or *.safetensors in folder {path}")
-            folder = path
-        elif path.name.endswith(".json"):
-            files, folder = self._from_index(path), path.parent
-        elif path.suffix == ".safetensors":
-            files, folder = [path], path.parent
-        else:
-            raise CheckpointError(f"pi0 checkpoint must be a .safetensors file, a shard index .json or a folder, got {path}")
-        for f in files:
-            if not f.exists():
-                raise CheckpointError(f"checkpoint shard {f} does not exist")
-        self.path = path
+        found = resolve_safetensors(path)
+        files, folder = found.files, found.folder
+        self.path = Path(path)
         self.shard: dict[str, Path] = {}
         self.raw_key: dict[str, str] = {}
         for f in files:
@@ -152,15 +128,6 @@ class _Tensors:
                     self.shard[n], self.raw_key[n] = f, k
         cfg = folder / "config.json"
         self.config: dict[str, Any] | None = json.loads(cfg.read_text()) if cfg.exists() else None
-
-    @staticmethod
-    def _from_index(index: Path) -> list[Path]:
-        if not index.exists():
-            raise CheckpointError(f"shard index {index} does not exist")
-        weight_map = json.loads(index.read_text()).get("weight_map")
-        if not isinstance(weight_map, dict):
-            raise CheckpointError(f"shard index {index} has no 'weight_map' object")
-        return [index.parent / name for name in sorted(set(weight_map.values()))]
 
     def shape(self, key: str) -> tuple[int, ...]:
         with safe_open(self.shard[key], framework="pt") as h:
@@ -209,7 +176,7 @@ def _gemma_from_shapes(t: _Tensors, base: str, head_dim: int | None, what: str) 
 def infer_config(t: _Tensors, layout: str, *, head_dim: int | None = None, **overrides: Any) -> tuple[PI0Config, str]:
     """PI0Config from config.json where present, else from tensor shapes.
 
-    Gemma dimensions: config.json ``moss_gemma`` (written by ``save_pi0``), else its
+    Gemma dimensions: config.json ``moss_gemma`` (written by ``save_pi0``, ``PI0.save_checkpoint``), else its
     ``paligemma_variant`` / ``action_expert_variant`` (gemma_2b, gemma_300m), else shapes:
     depth = 1 + largest layer index, width from q_proj columns, mlp from gate_proj rows,
     heads = q_proj rows / head_dim, kv heads = k_proj rows / head_dim with head_dim 256
@@ -254,40 +221,36 @@ def infer_config(t: _Tensors, layout: str, *, head_dim: int | None = None, **ove
 
 # -- load / save --------------------------------------------------------------------------
 
-def load_pi0(path: str | os.PathLike, *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
-             head_dim: int | None = None, **overrides: Any) -> tuple[PI0, LoadReport]:
-    """Build a PI0 from a LeRobot pi0 checkpoint -> (expert, report).
+def read_pi0(path: str | os.PathLike, parameter_shapes: Callable[[PI0Config], dict[str, tuple[int, ...]]], *,
+             head_dim: int | None = None, **overrides: Any) -> tuple[PI0Config, dict[str, torch.Tensor], LoadReport]:
+    """Read a LeRobot pi0 checkpoint -> (config, {moss parameter name: tensor}, report).
 
-    Raises CheckpointError listing every missing tensor, or naming a tensor whose shape
-    disagrees with the config (both shapes).  ``overrides`` are PI0Config fields
-    (horizon=, num_inference_steps=, ...).
+    parameter_shapes: config -> every parameter name of the expert and its shape
+    (``PI0.parameter_shapes``).  Raises CheckpointError listing every missing tensor, or
+    naming a tensor whose shape disagrees with the config (both shapes).  ``overrides`` are
+    PI0Config fields (horizon=, num_inference_steps=, ...).
     """
     t = _Tensors(path)
     layout = detect_layout(t.shard)
     config, source = infer_config(t, layout, head_dim=head_dim, **overrides)
-    with torch.device("meta"):
-        expert = PI0(config)
-    names = {name: checkpoint_key(name, layout) for name, _ in expert.named_parameters()}
+    shapes = parameter_shapes(config)
+    names = {name: checkpoint_key(name, layout) for name in shapes}
     missing = [key for key in names.values() if key not in t.shard]
     if missing:
         shown = "\n  ".join(missing[:20]) + (f"\n  ... and {len(missing) - 20} more" if len(missing) > 20 else "")
         raise CheckpointError(f"pi0 checkpoint {path} is missing {len(missing)} tensor(s):\n  {shown}")
-    params = dict(expert.named_parameters())
     for name, key in names.items():
-        if t.shape(key) != tuple(params[name].shape):
+        if t.shape(key) != shapes[name]:
             raise CheckpointError(
-                f"pi0 tensor {key} has shape {list(t.shape(key))}, the config needs {list(params[name].shape)} "
+                f"pi0 tensor {key} has shape {list(t.shape(key))}, the config needs {list(shapes[name])} "
                 f"(for {name})")
-    expert = expert.to_empty(device=device).to(dtype)
-    with torch.no_grad():
-        for name, param in expert.named_parameters():
-            param.copy_(t.get(names[name]))
+    tensors = {name: t.get(key) for name, key in names.items()}
     used = set(names.values())
     unused: dict[str, list[str]] = defaultdict(list)
     for key in sorted(t.shard):
         if key not in used:
             unused[_unused_group(key)].append(key)
-    return expert, LoadReport(str(path), layout, source, len(used), dict(unused))
+    return config, tensors, LoadReport(str(path), layout, source, len(used), dict(unused))
 
 
 def _config_json(config: PI0Config) -> dict[str, Any]:
@@ -314,48 +277,18 @@ def _config_json(config: PI0Config) -> dict[str, Any]:
     return out
 
 
-def _write_atomic(write, target: Path) -> None:
-    tmp = target.with_name(target.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, target)
-
-
-def save_pi0(expert: PI0, folder: str | os.PathLike, *, layout: str = DEFAULT_LAYOUT,
-             max_shard_bytes: int | None = None) -> Path:
-    """Write the expert's tensors in the LeRobot layout (+ config.json) into ``folder``.
+def save_pi0(parameters: dict[str, torch.Tensor], config: PI0Config, folder: str | os.PathLike, *,
+             layout: str = DEFAULT_LAYOUT, max_shard_bytes: int | None = None) -> Path:
+    """Write an expert's parameters ({moss name: tensor}) in the LeRobot layout (+ config.json).
 
     One ``model.safetensors``, or with ``max_shard_bytes`` shards
-    ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``.  Files are
-    written atomically (temp file + rename).  Only the tensors moss uses are written (no
-    vision tower / embeddings), so load -> save -> load is bit-identical.  -> the folder.
+    ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``; files are
+    written atomically and stale shards removed (``moss_core.io.write_sharded``).  Only the
+    tensors moss uses are written (no vision tower / embeddings), so load -> save -> load is
+    bit-identical.  -> the folder.
     """
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in expert.named_parameters()}
-    shards: list[dict[str, torch.Tensor]] = [{}]
-    size = 0
-    for key in sorted(tensors):
-        nbytes = tensors[key].numel() * tensors[key].element_size()
-        if max_shard_bytes is not None and shards[-1] and size + nbytes > max_shard_bytes:
-            shards.append({})
-            size = 0
-        shards[-1][key] = tensors[key]
-        size += nbytes
-    metadata = {"format": "pt"}
-    if len(shards) == 1:
-        _write_atomic(lambda p: save_file(shards[0], str(p), metadata=metadata), folder / SINGLE_NAME)
-        stale = folder / INDEX_NAME
-    else:
-        weight_map = {}
-        for i, shard in enumerate(shards, 1):
-            name = f"model-{i:05d}-of-{len(shards):05d}.safetensors"
-            _write_atomic(lambda p, s=shard: save_file(s, str(p), metadata=metadata), folder / name)
-            weight_map.update({k: name for k in shard})
-        index = {"metadata": {"total_size": sum(t.numel() * t.element_size() for t in tensors.values())},
-                 "weight_map": weight_map}
-        _write_atomic(lambda p: p.write_text(json.dumps(index, indent=2)), folder / INDEX_NAME)
-        stale = folder / SINGLE_NAME
-    if stale.exists():  # a folder holds one form, never both
-        stale.unlink()
-    _write_atomic(lambda p: p.write_text(json.dumps(_config_json(expert.config), indent=2)), folder / "config.json")
+    tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in parameters.items()}
+    write_sharded({key: tensors[key] for key in sorted(tensors)}, folder, max_shard_bytes)
+    atomic_write_json(folder / "config.json", _config_json(config))
     return folder

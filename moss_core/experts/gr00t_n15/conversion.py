@@ -13,9 +13,11 @@ tensor shapes (layers, widths, embodiments, ...).  Head counts are not visible i
 without a config they follow from ``head_dim`` (GR00T N1.5: 48 in the DiT, 64 in
 vl_self_attention).
 
-    config, state_dict, report = load_gr00t_n15("GR00T-N1.5-3B/")
-    expert, report = gr00t_from_checkpoint("GR00T-N1.5-3B/")
-    save_gr00t_n15(expert, "out/", max_shard_bytes=2**30)     # same layout, reloadable
+    config, state_dict, report = GR00T_N15.read_checkpoint("GR00T-N1.5-3B/")
+    expert, report = GR00T_N15.from_checkpoint("GR00T-N1.5-3B/")
+    expert.save_checkpoint("out/", max_shard_bytes=2**30)     # same layout, reloadable
+
+This module works on configs and state dicts only (``modeling`` builds the expert).
 """
 
 from __future__ import annotations
@@ -24,22 +26,19 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
-from torch import Tensor
+from torch import Tensor, nn
 
-from moss_core.experts.gr00t_n15 import GR00T_N15, GR00TConfig
+from moss_core.experts.gr00t_n15.config import GR00TConfig
+from moss_core.io import CheckpointError, atomic_write_json, resolve_safetensors, write_sharded
 
 HEAD = "action_head."
-INDEX = "model.safetensors.index.json"
-SINGLE = "model.safetensors"
 
 # action_head_cfg field -> GR00TConfig field
 CONFIG_FIELDS = {
@@ -65,10 +64,6 @@ DIT_FIELDS = {
 VL_FIELDS = {"num_layers": "vl_layers", "num_attention_heads": "vl_heads", "attention_head_dim": "vl_head_dim"}
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that does not fit gr00t_n15; the message names the tensor or field."""
-
-
 @dataclass
 class LoadReport:
     files: list[str]
@@ -92,30 +87,6 @@ class LoadReport:
 
 
 # -- reading ------------------------------------------------------------------------------------
-def _files(path: Path) -> tuple[list[Path], dict[str, Path] | None, Path]:
-    """-> (safetensors files, key -> file map for sharded checkpoints, folder)."""
-    if path.is_dir():
-        if (path / INDEX).exists():
-            return _files(path / INDEX)
-        if (path / SINGLE).exists():
-            return [path / SINGLE], None, path
-        found = sorted(path.glob("*.safetensors"))
-        if not found:
-            raise CheckpointError(f"{path} holds no {INDEX}, {SINGLE} or *.safetensors file")
-        return found, None, path
-    if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    if path.name.endswith(".index.json"):
-        index = json.loads(path.read_text())
-        if "weight_map" not in index:
-            raise CheckpointError(f"{path} has no 'weight_map'")
-        weight_map = {k: path.parent / f for k, f in index["weight_map"].items()}
-        return sorted(set(weight_map.values())), weight_map, path.parent
-    if path.suffix == ".safetensors":
-        return [path], None, path.parent
-    raise CheckpointError(f"{path}: expected a .safetensors file, a *.index.json or a folder")
-
-
 def _head_key(key: str) -> tuple[str, str] | None:
     """'_groot_model.action_head.model.x' -> ('_groot_model.', 'model.x'); None if not head."""
     i = key.find(HEAD)
@@ -165,7 +136,7 @@ def config_from_action_head_cfg(cfg: dict, base: GR00TConfig) -> GR00TConfig:
 
 
 def config_to_action_head_cfg(c: GR00TConfig) -> dict:
-    """GR00TConfig -> Isaac-GR00T's action_head_cfg dict (what save_gr00t_n15 writes)."""
+    """GR00TConfig -> Isaac-GR00T's action_head_cfg dict (what save_action_head writes)."""
     out: dict[str, Any] = {k: getattr(c, v) for k, v in CONFIG_FIELDS.items()}
     out.update(
         input_embedding_dim=c.width,
@@ -186,7 +157,7 @@ def infer_config(
 
     Needs head_dim / vl_head_dim to split widths into heads (not visible in shapes);
     horizon, steps and noise parameters come from ``base`` (default: the released head)."""
-    base = base or GR00T_N15.configs["full"]
+    base = base or GR00TConfig()  # the released head
 
     def shape(key: str) -> tuple[int, ...]:
         if key not in shapes:
@@ -226,15 +197,9 @@ def infer_config(
     return dataclasses.replace(base, **values)
 
 
-def expected_shapes(config: GR00TConfig) -> dict[str, tuple[int, ...]]:
-    """Every state-dict key of GR00T_N15(config) and its shape (built on the meta device)."""
-    with torch.device("meta"):
-        model = GR00T_N15(config)
-    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
-
-
-def load_gr00t_n15(
+def read_action_head(
     path: str | os.PathLike,
+    state_shapes: Callable[[GR00TConfig], dict[str, tuple[int, ...]]],
     config: GR00TConfig | None = None,
     head_dim: int = 48,
     vl_head_dim: int = 64,
@@ -243,22 +208,21 @@ def load_gr00t_n15(
     """Read a GR00T N1.5 checkpoint's action head.
 
     path:      .safetensors file, *.index.json, or a folder with either
+    state_shapes: config -> every state-dict key the expert has and its shape
+                  (``GR00T_N15.state_shapes``)
     config:    use this config instead of config.json / shape inference
     head_dim, vl_head_dim: head widths used when heads must be inferred from shapes
     overrides: GR00TConfig fields to set on top (e.g. horizon=16, dropout=0.0)
     returns:   (config, state_dict with ``action_head.`` and its prefix removed, report)
     raises CheckpointError naming missing tensors, or a tensor whose shape does not match.
     """
-    files, weight_map, folder = _files(Path(path))
+    found = resolve_safetensors(path)
+    files, folder = found.files, found.folder
     key_file: dict[str, Path] = {}
     for f in files:
         with safe_open(str(f), framework="pt") as sf:
             for k in sf.keys():
                 key_file[k] = f
-    if weight_map is not None:
-        missing_files = sorted({str(f) for f in weight_map.values() if not f.exists()})
-        if missing_files:
-            raise CheckpointError(f"shard(s) named in the index are missing: {', '.join(missing_files)}")
 
     head: dict[str, str] = {}  # stripped key -> stored key
     prefixes: set[str] = set()
@@ -295,7 +259,7 @@ def load_gr00t_n15(
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
 
-    expected = expected_shapes(cfg)
+    expected = state_shapes(cfg)
     missing = sorted(set(expected) - set(shapes))
     if missing:
         raise CheckpointError(
@@ -325,7 +289,7 @@ def load_gr00t_n15(
     return cfg, state, report
 
 
-def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
+def load_into(expert: nn.Module, state_dict: dict[str, Tensor]) -> None:
     """Copy a loaded state dict into an expert (strict: same keys and shapes)."""
     own = expert.state_dict()
     for k, v in state_dict.items():
@@ -338,73 +302,23 @@ def load_into(expert: GR00T_N15, state_dict: dict[str, Tensor]) -> None:
         )
 
 
-def gr00t_from_checkpoint(
-    path: str | os.PathLike, dtype: torch.dtype | None = None, **kwargs: Any
-) -> tuple[GR00T_N15, LoadReport]:
-    """Build a GR00T_N15 from a checkpoint (in the checkpoint's dtype unless ``dtype``)."""
-    cfg, state, report = load_gr00t_n15(path, **kwargs)
-    with torch.device("meta"):
-        expert = GR00T_N15(cfg)
-    expert = expert.to_empty(device="cpu")
-    expert = expert.to(dtype or next(iter(state.values())).dtype)
-    load_into(expert, state)
-    return expert, report
-
-
 # -- writing ------------------------------------------------------------------------------------
-def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def save_gr00t_n15(
-    expert: GR00T_N15,
+def save_action_head(
+    state_dict: dict[str, Tensor],
+    config: GR00TConfig,
     folder: str | os.PathLike,
     max_shard_bytes: int | None = None,
     prefix: str = HEAD,
 ) -> list[Path]:
     """Write the expert in the released layout: ``config.json`` (with action_head_cfg) and
     ``model.safetensors``, or shards ``model-0000i-of-0000n.safetensors`` plus
-    ``model.safetensors.index.json`` when the tensors exceed ``max_shard_bytes``.  Each file
-    is written atomically.  Returns the written paths."""
+    ``model.safetensors.index.json`` when the tensors exceed ``max_shard_bytes``
+    (``moss_core.io.write_sharded``: atomic, stale shards removed).  Returns the written paths."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in expert.state_dict().items()}
-    shards: list[dict[str, Tensor]] = [{}]
-    size = 0
-    for k, v in tensors.items():
-        n = v.numel() * v.element_size()
-        if max_shard_bytes is not None and shards[-1] and size + n > max_shard_bytes:
-            shards.append({})
-            size = 0
-        shards[-1][k] = v
-        size += n
-    written = []
-    meta = {"format": "pt"}
-    if len(shards) == 1:
-        p = folder / SINGLE
-        _atomic(p, lambda t: save_file(shards[0], t, metadata=meta))
-        written.append(p)
-    else:
-        weight_map = {}
-        for i, shard in enumerate(shards):
-            name = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
-            _atomic(folder / name, lambda t, s=shard: save_file(s, t, metadata=meta))
-            weight_map.update({k: name for k in shard})
-            written.append(folder / name)
-        total = sum(v.numel() * v.element_size() for v in tensors.values())
-        index = {"metadata": {"total_size": total}, "weight_map": weight_map}
-        _atomic(folder / INDEX, lambda t: Path(t).write_text(json.dumps(index, indent=2)))
-        written.append(folder / INDEX)
-    config = {"model_type": "gr00t_n1_5", "action_horizon": expert.config.horizon, "action_dim": expert.config.action_dim,
-              "action_head_cfg": config_to_action_head_cfg(expert.config)}
-    _atomic(folder / "config.json", lambda t: Path(t).write_text(json.dumps(config, indent=2)))
+    tensors = {prefix + k: v.detach().contiguous().cpu() for k, v in state_dict.items()}
+    written = write_sharded(tensors, folder, max_shard_bytes)
+    released = {"model_type": "gr00t_n1_5", "action_horizon": config.horizon, "action_dim": config.action_dim,
+                "action_head_cfg": config_to_action_head_cfg(config)}
+    written.append(atomic_write_json(folder / "config.json", released))
     written.append(folder / "config.json")
     return written
