@@ -31,7 +31,7 @@ def _stats(x: np.ndarray) -> dict[str, list[float]]:
 
 def measure(episodes: int, seed: int) -> dict:
     from moss_plugins.sim.env import MossSimEnv
-    from moss_plugins.sim.experts import run_expert
+    from moss_plugins.sim.demonstrators import run_expert
 
     per_task: dict[str, dict[str, np.ndarray]] = {}
     meta: dict = {"episodes": episodes, "seed": seed, "modalities": {}, "expert_success": {}}

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from moss_core.data.normalize import Normalizer
-from moss_core.recipe import checkpoint as ckpt
+from moss_core.io import CheckpointError
+from moss_core.model_files import load_model_files, read_model_files
 
 
 class ObservationError(ValueError):
@@ -77,19 +78,14 @@ class MossPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any) -> "MossPolicy":
         """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir."""
-        from moss_core.builder import build_from_config
-        from moss_core.model import MossConfig
-
-        state, config, ck = ckpt.read_checkpoint(path)
-        if "processor" not in config:
-            raise ckpt.CheckpointError(f"{ck}/config.json has no 'processor' (normalisation stats); not a moss train checkpoint")
-        model = build_from_config(MossConfig.from_dict(config["model"]))
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ckpt.CheckpointError(f"{ck}: weights do not match config: missing {sorted(missing)[:4]}, "
-                                       f"unexpected {sorted(unexpected)[:4]}")
-        seed = int(config.get("recipe", {}).get("seed", 0))
-        return cls(model, Normalizer.from_dict(config["processor"]), device=device, seed=seed, source=ck, **kwargs)
+        files = read_model_files(path)
+        if "processor" not in files.config:
+            raise CheckpointError(f"{files.folder}/config.json has no 'processor' (normalisation stats); "
+                                  "not a moss train checkpoint")
+        model = load_model_files(files)
+        seed = int(files.config.get("recipe", {}).get("seed", 0))
+        return cls(model, Normalizer.from_dict(files.config["processor"]), device=device, seed=seed,
+                   source=files.folder, **kwargs)
 
     def reset(self, seed: int | None = None) -> None:
         """Start of an episode: forget the past windows, restart the sampling noise.
@@ -134,20 +130,21 @@ class MossPolicy:
         cfg = self.model.config
         state = observation_vector("observation.state", obs["observation.state"], cfg.state_dim or None)
         raw: dict[str, Any] = {"observation.state": t(state), "task": [str(obs.get("task", ""))]}
-        if cfg.backbone == "lowdim" and cfg.backbone_kwargs.get("env_dim"):
-            if "observation.environment_state" not in obs:
-                raise KeyError("this policy's lowdim backbone needs 'observation.environment_state'")
-            env = observation_vector("observation.environment_state", obs["observation.environment_state"],
-                                     int(cfg.backbone_kwargs["env_dim"]))
-            raw["observation.environment_state"] = t(env)
-        for k, v in obs.items():
-            if k.startswith("observation.images.") or k in ("observation.vlm_features", "observation.vlm_mask"):
-                x = torch.as_tensor(np.asarray(v))[None]
-                if x.is_floating_point() and not bool(torch.isfinite(x).all()):
-                    raise ObservationError(f"'{k}' holds NaN/inf")
-                if k.startswith("observation.images.") and x.dtype == torch.uint8:
-                    x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
-                raw[k] = x
+        for inp in self.model.backbone.inputs():  # what the backbone declares it reads
+            if inp.key not in obs:
+                if inp.required:
+                    raise KeyError(f"this policy's {cfg.backbone} backbone needs '{inp.key}'")
+                continue
+            if inp.kind == "vector":
+                size = int(np.prod(inp.shape)) if inp.shape and -1 not in inp.shape else None
+                raw[inp.key] = t(observation_vector(inp.key, obs[inp.key], size).reshape(inp.shape or (-1,)))
+                continue
+            x = torch.as_tensor(np.asarray(obs[inp.key]))[None]
+            if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                raise ObservationError(f"'{inp.key}' holds NaN/inf")
+            if inp.kind == "image" and x.dtype == torch.uint8:
+                x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
+            raw[inp.key] = x
         frames: dict[str, np.ndarray | None] = {}
         for m, d in zip(self.modalities, cfg.modality_dims):
             key = f"observation.{m}"

@@ -38,6 +38,7 @@ def build(
     import torch
 
     from moss_core.builder import build_from_config, build_policy, make_config
+    from moss_core.model_files import save_model
     from moss_core.report import model_table
 
     with handled():
@@ -57,7 +58,7 @@ def build(
                                   if weights is not None else None))
         if out is not None:
             with console.status(f"writing {out}..."):
-                model.save_pretrained(out)
+                save_model(model, out)
             console.print(f"wrote {out / 'config.json'} and {out / 'model.safetensors'}")
 
 
@@ -78,9 +79,10 @@ def check_out_folder(out: Path, force: bool) -> None:
 
 
 def list_cmd(
-    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones (default: all)"),
+    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones | commands "
+                                          "(default: all)"),
 ) -> None:
-    """Show every registered modality, embodiment, expert and backbone, and the package it came from."""
+    """Show every registered modality, embodiment, expert, backbone and command plugin, and its package."""
     from moss_core.registry import GROUPS, REGISTRY, SINGULAR, UnknownGroupError
 
     with handled():
@@ -113,5 +115,8 @@ def _details(group: str, obj) -> str:
         return f"sizes: {sizes}; flow: {flow}"
     if group == "backbones":
         return "reads: " + (", ".join(obj.input_keys) or "-")
+    if group == "commands":
+        doc = (getattr(obj, "__doc__", None) or "").strip()
+        return doc.splitlines()[0] if doc else ""
     return ""
 

@@ -41,7 +41,7 @@ from moss_core.testing import reading_bounds
 
 # Where the simulator pieces live today; kept in one place so a move retargets one block.
 from moss_plugins.sim.env import MossSimEnv
-from moss_plugins.sim.experts import make_expert as make_demonstrator
+from moss_plugins.sim.demonstrators import make_expert as make_demonstrator
 from moss_plugins.sim.sensors.adapter import SensorAdapter
 
 FAMILY = "robosuite"

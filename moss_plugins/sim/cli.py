@@ -8,6 +8,8 @@ from typing import List, Optional
 import typer
 
 from moss_core.cli.errors import fail, handled
+from moss_core.extras import MissingExtraError, require_extra
+from moss_core.io import atomic_write_json
 
 
 def _quiet(verbose: bool) -> None:
@@ -17,6 +19,10 @@ def _quiet(verbose: bool) -> None:
 
 
 def _check_task(task: str) -> None:
+    try:
+        require_extra("sim", "the simulation suite")
+    except MissingExtraError as exc:
+        fail(str(exc))
     from moss_plugins.sim.tasks import TASKS
 
     if task not in TASKS:
@@ -33,6 +39,7 @@ def _progress():
 
 
 def register(app: typer.Typer) -> None:
+    """collect, eval: scripted demonstrations and closed-loop evaluation in robosuite"""
     @app.command("collect")
     def collect_cmd(
         task: str = typer.Option(..., "--task", help="SortByWeight | FragileGrasp | BoardWipe"),
@@ -139,9 +146,6 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"  phases reached: {reached}; execution failures stalled at: {res['stalled_at'] or '{}'}")
         res["checkpoint"] = str(checkpoint)
         if out is not None:
-            from moss_core.io import atomic_write_json
-
-            out.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(out, res)
             typer.echo(f"results written to {out}")
         if rerun is not None:
