@@ -1,11 +1,13 @@
 """The single door to everything moss knows by name.
 
-Four groups, each filled from the Python entry-point group of the same name:
+Five groups, each filled from the Python entry-point group of the same name:
 
     moss.modalities   -> ModalitySpec          (tactile, torque, force, wrench, ...)
     moss.embodiments  -> EmbodimentSpec        (franka, openarm_inspire, robosuite_panda, ...)
     moss.experts      -> ActionExpert subclass (gr00t_n15, pi0, ...)
     moss.backbones    -> Backbone subclass     (lowdim, image, cached, ...)
+    moss.commands     -> register(app: typer.Typer) adding a family of `moss` sub-commands
+                         (sim: collect/eval, experiment, ...)
 
 The built-ins register through the same entry points in ``pyproject.toml`` as a
 third-party package does, so nothing here knows any plugin by name.  Loading a
@@ -23,8 +25,9 @@ import importlib.metadata as md
 from dataclasses import dataclass, field
 from typing import Any
 
-GROUPS = ("modalities", "embodiments", "experts", "backbones")
-SINGULAR = {"modalities": "modality", "embodiments": "embodiment", "experts": "expert", "backbones": "backbone"}
+GROUPS = ("modalities", "embodiments", "experts", "backbones", "commands")
+SINGULAR = {"modalities": "modality", "embodiments": "embodiment", "experts": "expert", "backbones": "backbone",
+            "commands": "command plugin"}
 
 
 class RegistryError(Exception):
@@ -87,6 +90,21 @@ class _Group:
     failures: dict[str, Failure] = field(default_factory=dict)
 
 
+def _kind_problem(group: str, name: str, obj: Any) -> str:
+    """Why ``obj`` cannot be the ``group`` entry ``name`` ("" if it can): wrong kind, or a spec of another name."""
+    if group in ("modalities", "embodiments"):
+        from moss_core.specs import EmbodimentSpec, ModalitySpec
+
+        kind = ModalitySpec if group == "modalities" else EmbodimentSpec
+        if not isinstance(obj, kind):
+            return f"entry point resolves to a {type(obj).__name__}, not a {kind.__name__}"
+        if obj.name != name:
+            return f"entry point name '{name}' differs from the spec's name '{obj.name}'; make them agree"
+    elif group in ("experts", "backbones") and not isinstance(obj, type):
+        return f"entry point resolves to a {type(obj).__name__}, not a {SINGULAR[group]} class"
+    return ""
+
+
 class Registry:
     """Entry points loaded on first use, per group; runtime registrations on top."""
 
@@ -119,8 +137,12 @@ class Registry:
                 obj = importlib.import_module(module)
                 for part in attr.split(".") if attr else []:
                     obj = getattr(obj, part)
+                problem = _kind_problem(group, name, obj)
             except Exception as exc:  # a broken plugin must not break the others
                 loaded.failures[name] = Failure(group, name, package, target, f"{type(exc).__name__}: {exc}")
+                continue
+            if problem:
+                loaded.failures[name] = Failure(group, name, package, target, problem)
                 continue
             loaded.entries[name] = Entry(group, name, obj, package, target)
         self._groups[group] = loaded
@@ -142,6 +164,16 @@ class Registry:
 
     def failures(self, group: str) -> list[Failure]:
         return list(self._load(group).failures.values())
+
+    def record_failure(self, group: str, name: str, error: BaseException) -> Failure:
+        """A registered object that loaded but failed when used (a command plugin whose
+        ``register(app)`` raised): from now on it is reported like an import failure."""
+        g = self._load(group)
+        entry = g.entries.pop(name, None) or self._runtime[group].pop(name, None)
+        package, target = (entry.package, entry.target) if entry is not None else ("<unknown>", "<unknown>")
+        failure = Failure(group, name, package, target, f"{type(error).__name__}: {error}")
+        g.failures[name] = failure
+        return failure
 
     def names(self, group: str) -> list[str]:
         return [e.name for e in self.entries(group)]
@@ -186,3 +218,7 @@ def get_expert(name: str):
 
 def get_backbone(name: str):
     return REGISTRY.get("backbones", name)
+
+
+def get_command_plugin(name: str):
+    return REGISTRY.get("commands", name)

@@ -33,17 +33,20 @@ def build(
     expert_override: Optional[List[str]] = typer.Option(
         None, "--expert-override", help="expert config field KEY=VALUE (TOML value), e.g. mask_vl_padding=false; repeatable"),
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
+    force: bool = typer.Option(False, "--force", help="replace a model or trained run already in --out"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
 ) -> None:
     """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
     import torch
 
     from moss_core.builder import build_from_config, build_policy, make_config
+    from moss_core.model_files import save_model
+    from moss_core.recipe.schema import parse_override
     from moss_core.report import model_table
 
-    from moss_core.recipe.schema import parse_override
-
     with handled():
+        if out is not None:
+            check_out_folder(out, force)  # before any building: refuse or fail fast
         overrides = dict(parse_override(o) for o in expert_override or []) or None
         config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
                              expert_overrides=None if weights is not None else overrides)
@@ -60,14 +63,31 @@ def build(
                                   if weights is not None else None))
         if out is not None:
             with console.status(f"writing {out}..."):
-                model.save_pretrained(out)
+                save_model(model, out)
             console.print(f"wrote {out / 'config.json'} and {out / 'model.safetensors'}")
 
 
+def check_out_folder(out: Path, force: bool) -> None:
+    """``--out`` must not hold a model or a run (unless ``force``) and must be writable, checked up front."""
+    import os
+
+    from moss_core.io import atomic_write_bytes
+
+    held = [p for p in ("config.json", "model.safetensors", "final", "run.json", "checkpoints") if (out / p).exists()]
+    if held and not force:
+        raise ValueError(f"--out {out} already holds {', '.join(held)} (a model or a trained run); choose another "
+                         "folder or pass --force to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+    probe = out / f".moss-write-probe-{os.getpid()}"
+    atomic_write_bytes(probe, b"")  # PermissionError / read-only / full disk: one line, before building
+    probe.unlink()
+
+
 def list_cmd(
-    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones (default: all)"),
+    group: Optional[str] = typer.Argument(None, help="modalities | embodiments | experts | backbones | commands "
+                                          "(default: all)"),
 ) -> None:
-    """Show every registered modality, embodiment, expert and backbone, and the package it came from."""
+    """Show every registered modality, embodiment, expert, backbone and command plugin, and its package."""
     from moss_core.registry import GROUPS, REGISTRY, SINGULAR, UnknownGroupError
 
     with handled():
@@ -100,5 +120,8 @@ def _details(group: str, obj) -> str:
         return f"sizes: {sizes}; flow: {flow}"
     if group == "backbones":
         return "reads: " + (", ".join(obj.input_keys) or "-")
+    if group == "commands":
+        doc = (getattr(obj, "__doc__", None) or "").strip()
+        return doc.splitlines()[0] if doc else ""
     return ""
 
