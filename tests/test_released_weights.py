@@ -26,6 +26,7 @@ from moss_core.experts.gr00t_n15.modeling import GR00T_N15
 from moss_core.experts.pi0.modeling import PI0
 from moss_core.export import export_expert
 from moss_core.io import CheckpointError, checkpoint_digest
+from moss_core.model_files import save_model
 from moss_core.recipe.checkpoint import read_checkpoint
 from tests.reference import gr00t_reference as ref
 from tests.test_gr00t_n15 import CFG as REFERENCE_CFG
@@ -76,7 +77,7 @@ def test_train_from_released_gr00t_stage1_keeps_expert_bit_identical(gr00t_ckpt,
     res = CliRunner().invoke(app, [
         "train", "sim_gr00t_small", "--data", str(dataset), "--out", str(out), "-q", f"weights={gr00t_ckpt}",
         'embodiment=""', "batch_size=2", "log_every=1", "stage1.steps=2", "stage2.steps=1", "checkpoint_every=1",
-        "modality_dropout=0.0",
+        "checkpoint_keep=3", "modality_dropout=0.0",
     ])
     assert res.exit_code == 0, res.output
     run = json.loads((out / "run.json").read_text())
@@ -117,7 +118,7 @@ def test_pi0_export_round_trip(tmp_path):
     with torch.no_grad():
         for p in model.expert.parameters():
             p.add_(0.01)  # as if fine-tuned
-    model.save_pretrained(tmp_path / "moss")
+    save_model(model, tmp_path / "moss")
     (tmp_path / "moss" / "config.json").write_text(json.dumps(
         {"model": model.config.to_dict(), "weights": model.weights_source}))
     out = export_expert(tmp_path / "moss", tmp_path / "export")
