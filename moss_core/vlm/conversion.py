@@ -31,14 +31,12 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from moss_core.io import CheckpointError, resolve_safetensors
-
-if TYPE_CHECKING:
-    from moss_core.vlm.paligemma import PaliGemmaBackbone, SiglipSize
+from moss_core.vlm.sizes import SiglipSize
 
 PG = "model.paligemma_with_expert.paligemma."
 LAYOUTS = {
@@ -174,7 +172,7 @@ class BackboneLoadReport:
         return f"paligemma backbone from {self.path}: {self.loaded} tensors loaded, layout '{self.layout}'"
 
 
-def load_into(backbone: PaliGemmaBackbone, ckpt: Checkpoint) -> BackboneLoadReport:
+def load_into(backbone: torch.nn.Module, ckpt: Checkpoint) -> BackboneLoadReport:
     """Copy every backbone parameter from ``ckpt``; CheckpointError lists missing tensors or names a
     tensor whose shape disagrees (both shapes).  Buffers (SigLIP's position ids) are not stored."""
     layout = detect_layout(ckpt)
@@ -194,6 +192,6 @@ def load_into(backbone: PaliGemmaBackbone, ckpt: Checkpoint) -> BackboneLoadRepo
     return BackboneLoadReport(str(ckpt.path), layout, len(names))
 
 
-def backbone_tensors(backbone: PaliGemmaBackbone, layout: str = "model_language_model") -> dict[str, torch.Tensor]:
+def backbone_tensors(backbone: torch.nn.Module, layout: str = "model_language_model") -> dict[str, torch.Tensor]:
     """The backbone's parameters under their LeRobot pi0 keys (for writing a whole pi0 checkpoint)."""
     return {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in backbone.named_parameters()}

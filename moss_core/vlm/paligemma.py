@@ -25,7 +25,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,40 +32,12 @@ import torch
 from torch import Tensor, nn
 
 from moss_core.backbones import Backbone
-from moss_core.vlm.images import PI0_IMAGE_SIZE, pi0_pixels
+from moss_core.vlm import conversion
+from moss_core.vlm.images import pi0_pixels
 from moss_core.vlm.requirements import require
+from moss_core.vlm.sizes import SIGLIP_SIZES, SiglipSize
 from moss_core.vlm.tokenizer import PI0_MAX_TOKENS, PromptTokenizer
 
-
-@dataclass(frozen=True)
-class SiglipSize:
-    """SigLIP vision tower dimensions (V = width)."""
-
-    width: int = 1152
-    depth: int = 27
-    mlp_dim: int = 4304
-    num_heads: int = 16
-    patch_size: int = 14
-    image_size: int = PI0_IMAGE_SIZE
-    layer_norm_eps: float = 1e-6
-
-    def __post_init__(self) -> None:
-        if self.width % self.num_heads:
-            raise ValueError(f"SigLIP width {self.width} is not a multiple of num_heads {self.num_heads}")
-        if self.image_size % self.patch_size:
-            raise ValueError(f"SigLIP image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-
-    @property
-    def tokens(self) -> int:
-        """P, image tokens per camera."""
-        return (self.image_size // self.patch_size) ** 2
-
-
-#: PaliGemma's SigLIP So400m/14 at 224 px (pi0), and a reduced tower for CPU tests
-SIGLIP_SIZES = {
-    "full": SiglipSize(),
-    "small": SiglipSize(width=32, depth=2, mlp_dim=64, num_heads=2, patch_size=8, image_size=32),
-}
 #: PaliGemma's vocabulary (Gemma's 256k SentencePiece pieces + 1024 location + 128 segmentation tokens)
 PALIGEMMA_VOCAB = 257_152
 
@@ -106,8 +77,6 @@ class PaliGemmaBackbone(Backbone):
                  vocab_size: int | None = None, max_tokens: int = PI0_MAX_TOKENS,
                  cameras: tuple[str, ...] | list[str] | None = None, trainable: bool = False):
         super().__init__(out_dim, state_dim, embodiment)
-        from moss_core.vlm import conversion
-
         if size not in SIGLIP_SIZES:
             raise ValueError(f"paligemma backbone size '{size}' is not one of {', '.join(SIGLIP_SIZES)}")
         fields = {f.name for f in dataclasses.fields(SiglipSize)}
@@ -155,8 +124,6 @@ class PaliGemmaBackbone(Backbone):
         """Dh a checkpoint's embedding table fixes (None without ``weights``)."""
         if weights is None:
             return None
-        from moss_core.vlm import conversion
-
         return conversion.embedding_width(conversion.open_checkpoint(weights))
 
     @property
