@@ -15,7 +15,7 @@ refuses any pickle that would build an object or call a function (a crafted file
 one line naming it).  Weights are checked on every read: the digest recorded at write time,
 and that every tensor is finite, so a corrupted or diverged checkpoint is refused by name.
 
-``config.json`` carries the model config under "model", so ``moss_core.weights.load_model``
+``config.json`` carries the model config under "model", so ``moss_core.model_files.load_model``
 reads a checkpoint directory as it reads a saved model.
 """
 

@@ -46,7 +46,7 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
             on_episode: Callable[[int, dict], None] | None = None, action_noise: float = 0.0) -> dict[str, Any]:
     """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}.
 
-    ``action_noise`` > 0: noise-injected demonstrations (experts.run_expert): the executed
+    ``action_noise`` > 0: noise-injected demonstrations (demonstrators.run_expert): the executed
     translation is perturbed, the stored action is the expert's corrective one."""
     from moss_core.data.lerobot import LeRobotWriter
 
