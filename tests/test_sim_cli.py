@@ -11,7 +11,6 @@ from typer.testing import CliRunner
 
 from moss_core.cli.app import app
 from moss_core.data.lerobot import LeRobotDataset
-from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.evaluate import evaluate, wilson_interval
 from moss_plugins.sim.demonstrators import make_expert
 

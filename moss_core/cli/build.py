@@ -39,7 +39,7 @@ def build(
 
     from moss_core.builder import build_from_config, build_policy, make_config
     from moss_core.model_files import save_model
-    from moss_core.report import model_table
+    from moss_core.build_table import model_table
 
     with handled():
         if out is not None:
