@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 
 from moss_core.cli.errors import handled
-from moss_core.extras import require_extra
+from moss_core.extras import require, require_extra
 
 
 def register(app: typer.Typer) -> None:
@@ -50,6 +50,7 @@ def results(
 
     with handled():
         require_extra("viz", "moss results")
+        require("scipy", "moss results")  # the statistics (Fisher exact, Wilson intervals)
         rows, _ = load_results(results_json)
         paths = write_report(rows, out, reference, title, alpha)
     typer.echo(paths["markdown"].read_text())
