@@ -50,6 +50,8 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
+        action_noise: float = typer.Option(0.0, "--action-noise", help="std of the noise on the executed "
+                                           "translation (action units); the stored action is the expert's correction"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
@@ -57,6 +59,8 @@ def register(app: typer.Typer) -> None:
         _check_task(task)
         if episodes <= 0:
             fail(f"--episodes must be a positive int, got {episodes}")
+        if action_noise < 0:
+            fail(f"--action-noise must be >= 0, got {action_noise}")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:
@@ -73,7 +77,7 @@ def register(app: typer.Typer) -> None:
 
             with handled():
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
-                              keep_failures=keep_failures, on_episode=tick)
+                              keep_failures=keep_failures, on_episode=tick, action_noise=action_noise)
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"
                    f"{res['attempts']}, failures {res['failures'] or '{}'}, next seed {res['next_seed']})")
         if res["written"] < episodes:
@@ -90,6 +94,10 @@ def register(app: typer.Typer) -> None:
         dead: List[str] = typer.Option([], "--dead", help="sensor treated as failed (stream masked, reading zeroed)"),
         zero: List[str] = typer.Option([], "--zero", help="sensor whose reading is zeroed (stream kept)"),
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
+        ensemble: int = typer.Option(1, "--ensemble", help="temporal ensembling: average the last N chunks' "
+                                     "actions for each step (1 = plain chunk execution)"),
+        noise: Optional[str] = typer.Option(None, "--noise", help="sampling noise: 'call' (new at every re-plan) "
+                                            "or 'episode' (one x_0 per episode); default: the policy's"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
                                              "is evaluated to this .rrd: signals, predicted futures, attention, events"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality for the env to observe "
@@ -124,12 +132,18 @@ def register(app: typer.Typer) -> None:
 
             with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
-                               modalities=modality, workers=workers, on_episode=tick, rerun=rerun)
+                               modalities=modality, workers=workers, on_episode=tick, rerun=rerun,
+                               ensemble=ensemble, noise=noise)
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")
+        kinds = res["failure_kinds"]
+        typer.echo(f"  failures: {kinds['execution']} execution, {kinds['decision']} hidden decision")
         for reason, count in sorted(res["failures"].items(), key=lambda kv: -kv[1]):
-            typer.echo(f"  {reason or 'unknown'}: {count}")
+            kind = "decision" if reason in res["decision_failures"] else "execution"
+            typer.echo(f"  {reason or 'unknown'} ({kind}): {count}")
+        reached = ", ".join(f"{p} {n}" for p, n in res["phases"].items())
+        typer.echo(f"  phases reached: {reached}; execution failures stalled at: {res['stalled_at'] or '{}'}")
         res["checkpoint"] = str(checkpoint)
         if out is not None:
             atomic_write_json(out, res)

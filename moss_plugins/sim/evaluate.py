@@ -23,6 +23,7 @@ follow the policy's checkpoint (its embodiment and streams); a stream the sim ca
 
 from __future__ import annotations
 
+import inspect
 import multiprocessing as mp
 from collections import Counter
 from pathlib import Path
@@ -36,11 +37,17 @@ EVAL_SEED = 1000
 
 
 def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[str] = (),
-                zero: Sequence[str] = (), on_step: Callable[[int, dict, Any], None] | None = None) -> dict[str, Any]:
-    """One closed-loop episode -> {"seed", "success", "failure", "hidden", "steps"}.
+                zero: Sequence[str] = (), on_step: Callable[[int, dict, Any], None] | None = None,
+                ensemble: int = 1, ensemble_decay: float = 0.01) -> dict[str, Any]:
+    """One closed-loop episode -> {"seed", "success", "failure", "failure_kind", "hidden", "steps",
+    "progress", "stalled_at", "plans"}.
 
-    on_step(step, obs, prediction) sees every frame as the env returned it (before any sensor
-    is silenced); ``prediction`` is the policy's output at re-planning steps, else None."""
+    Re-plans every ``n_action_steps``; ``ensemble`` > 1 averages the last chunks' predictions for
+    each step (temporal ensembling, see moss_plugins.sim.execution).  on_step(step, obs,
+    prediction) sees every frame as the env returned it (before any sensor is silenced);
+    ``prediction`` is the policy's output at re-planning steps, else None."""
+    from moss_plugins.sim.execution import ChunkExecutor
+
     blank = {f"observation.{m}" for m in (*dead, *zero)}
     for key in blank:
         if key not in env.observation_space.spaces:
@@ -48,6 +55,7 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
     # frames executed between re-plans still enter the policy's past windows (they hold consecutive
     # frames m_{t-H+1..t}, as in training): via observe(), else MossPolicy.build_batch()
     observe = getattr(policy, "observe", None) or getattr(policy, "build_batch", None)
+    executor = ChunkExecutor(n_action_steps, ensemble, ensemble_decay)
 
     def frame_of(obs):
         frame = {k: (np.zeros_like(v) if k in blank else v) for k, v in obs.items()}
@@ -55,40 +63,66 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
         return frame
 
     obs, info = env.reset(seed=seed)
-    policy.reset()
-    steps, done = 0, False
-    while not done:
-        out = policy.predict_action(frame_of(obs), dead=tuple(dead))
+    if "seed" in inspect.signature(policy.reset).parameters:
+        policy.reset(seed=seed)  # its own sampling noise per episode, whatever worker runs it
+    else:
+        policy.reset()
+    steps = plans = 0
+    while True:
+        prediction = None
+        if executor.needs_plan():
+            prediction = policy.predict_action(frame_of(obs), dead=tuple(dead))
+            executor.add_chunk(prediction.actions)
+            plans += 1
+        elif observe is not None:
+            observe(frame_of(obs), dead=tuple(dead))
         if on_step is not None:
-            on_step(steps, obs, out)
-        chunk = np.asarray(out.actions)
-        n = min(max(1, n_action_steps), len(chunk))
-        for j, action in enumerate(chunk[:n]):
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            done = terminated or truncated
-            if (done or j < n - 1) and on_step is not None:
+            on_step(steps, obs, prediction)
+        obs, _, terminated, truncated, info = env.step(executor.next_action())
+        steps += 1
+        if terminated or truncated:
+            if on_step is not None:
                 on_step(steps, obs, None)
-            if done:
-                break
-            if j < n - 1 and observe is not None:
-                observe(frame_of(obs), dead=tuple(dead))
+            break
+    return {**episode_record(env.task, seed, info, steps), "plans": plans}
+
+
+def episode_record(task, seed: int, info: dict[str, Any], steps: int) -> dict[str, Any]:
+    """The JSON record of one finished episode: outcome, failure kind and per-phase progress."""
+    from moss_plugins.sim.tasks import failure_kind
+
     return {"seed": int(seed), "success": bool(info["success"]), "failure": info["failure"],
-            "hidden": info["hidden"], "steps": steps}
+            "failure_kind": failure_kind(task, info["failure"]), "hidden": info["hidden"], "steps": steps,
+            "progress": dict(info["progress"]), "stalled_at": "" if info["success"] else task.stalled_at()}
 
 
 def summarize(task: str, records: list[dict[str, Any]], **settings: Any) -> dict[str, Any]:
+    """Success with its Wilson interval, failure reasons, and (from the records' progress) how many
+    episodes reached each phase, failures split into execution / decision (the task's definition),
+    and where the execution failures stalled (their first phase not reached)."""
+    from moss_plugins.sim.tasks import TASKS, failure_kind
+
     n = len(records)
     k = sum(r["success"] for r in records)
     lo, hi = wilson_interval(k, n)
+    phases = TASKS[task].phases
+    failed = [r for r in records if not r["success"]]
+    kinds = Counter(failure_kind(TASKS[task], r["failure"]) for r in failed)
     return {
         "task": task,
         "episodes": n,
         "successes": k,
         "success_rate": k / n if n else 0.0,
         "ci95": [lo, hi],
-        "failures": dict(Counter(r["failure"] for r in records if not r["success"])),
+        "failures": dict(Counter(r["failure"] for r in failed)),
+        "failure_kinds": {"execution": kinds["execution"], "decision": kinds["decision"]},
+        "execution_failures": sorted(TASKS[task].execution_failures()),
+        "decision_failures": sorted(TASKS[task].decision_failures),
+        "phases": {p: sum(bool(r.get("progress", {}).get(p)) for r in records) for p in phases},
+        "stalled_at": dict(Counter(r.get("stalled_at", "") for r in failed
+                                   if failure_kind(TASKS[task], r["failure"]) == "execution")),
         "mean_steps": float(np.mean([r["steps"] for r in records])) if n else 0.0,
+        "mean_plans": float(np.mean([r.get("plans", 0) for r in records])) if n else 0.0,  # policy calls per episode
         "settings": settings,
         "per_episode": records,
     }
@@ -102,26 +136,29 @@ class EvalWorkerError(RuntimeError):
     """An evaluation worker process died (killed, out of memory, a crash in native code)."""
 
 
-def _load(policy):
+def _load(policy, noise: str | None = None):
+    """A checkpoint path -> MossPolicy; ``noise`` (MossPolicy.NOISE_MODES) overrides its noise mode."""
     if isinstance(policy, (str, Path)):
         from moss_core.policy import MossPolicy
 
-        return MossPolicy.from_checkpoint(policy)
+        policy = MossPolicy.from_checkpoint(policy)
+    if noise is not None:
+        policy.noise = noise
     return policy
 
 
-def _worker_init(policy, task: str, env_kwargs: dict) -> None:
+def _worker_init(policy, task: str, env_kwargs: dict, execution: dict | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
+    _WORKER["execution"] = dict(execution or {})
     from moss_plugins.sim.env import MossSimEnv
 
     _WORKER.update(policy=_load(policy), env=MossSimEnv(task, **env_kwargs))
 
 
 def _worker_run(args) -> dict[str, Any]:
-    seed, n, dead, zero = args
-    return run_episode(_WORKER["env"], _WORKER["policy"], seed, n, dead, zero)
+    return run_episode(_WORKER["env"], _WORKER["policy"], *args, **_WORKER.get("execution", {}))
 
 
 def check_env_sensors(task: str, env_kwargs: dict) -> None:
@@ -144,7 +181,8 @@ def check_env_sensors(task: str, env_kwargs: dict) -> None:
 def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_action_steps: int = 8,
              dead: Iterable[str] = (), zero: Iterable[str] = (), modalities: Sequence[str] = (),
              workers: int = 1, on_episode: Callable[[int, dict], None] | None = None,
-             rerun: str | Path | None = None, torch_threads: int | None = 1) -> dict[str, Any]:
+             rerun: str | Path | None = None, torch_threads: int | None = 1, ensemble: int = 1,
+             ensemble_decay: float = 0.01, noise: str | None = None) -> dict[str, Any]:
     """Run ``episodes`` episodes (seeds seed..seed+episodes-1) -> summary dict (JSON-able).
 
     policy:    a MossPolicy-like object, or a checkpoint path (loaded here first, so a broken
@@ -154,6 +192,9 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
                result counts like any other.
     torch_threads: intra-op threads while evaluating in this process (None: leave torch as it is);
                workers always use 1.
+    n_action_steps, ensemble, ensemble_decay: how chunks are executed (moss_plugins.sim.execution).
+    noise:     MossPolicy's sampling-noise mode ("call" draws new noise at every re-plan, "episode"
+               reuses one x_0 per episode), None keeps the policy's.
     on_episode(i, record) is called as each episode finishes (progress bars).
     A worker that dies raises EvalWorkerError at once, naming the seeds it left unfinished."""
     from moss_plugins.sim.env import make_task
@@ -165,8 +206,14 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
         raise ValueError(f"n_action_steps must be a positive int, got {n_action_steps}")
     if workers <= 0:
         raise ValueError(f"workers must be a positive int, got {workers}")
+    from moss_plugins.sim.execution import ChunkExecutor
+
+    ChunkExecutor(n_action_steps, ensemble, ensemble_decay)  # bad settings fail before any episode runs
+    if noise is not None and noise not in ("call", "episode"):
+        raise ValueError(f"noise must be 'call' or 'episode' (or None: the policy's own), got {noise!r}")
+    execution = {"ensemble": ensemble, "ensemble_decay": ensemble_decay}
     dead, zero = tuple(dead), tuple(zero)
-    policy = _load(policy)  # in the parent: a broken checkpoint fails here, once, with its own message
+    policy = _load(policy, noise)  # in the parent: a broken checkpoint fails here, once, with its own message
     from moss_plugins.sim.recording import policy_env_kwargs
 
     env_kwargs = policy_env_kwargs(policy, modalities)
@@ -186,45 +233,46 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
         torch.set_num_threads(torch_threads)
     try:
         if workers <= 1 or episodes - (rerun is not None) <= 0:
-            _evaluate_here(policy, task, jobs, env_kwargs, rerun, done)
+            _evaluate_here(policy, task, jobs, env_kwargs, rerun, done, execution)
         else:
-            _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done)
+            _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done, execution)
     finally:
         torch.set_num_threads(threads)
     ordered = [records[i] for i in range(episodes)]
     return summarize(task, ordered, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
-                     modalities=list(env_kwargs["modalities"]))
+                     modalities=list(env_kwargs["modalities"]), ensemble=ensemble, ensemble_decay=ensemble_decay,
+                     noise=getattr(policy, "noise", None))
 
 
-def _record_first(policy, task, job, env_kwargs, rerun) -> dict[str, Any]:
+def _record_first(policy, task, job, env_kwargs, rerun, execution) -> dict[str, Any]:
     from moss_plugins.sim.recording import make_recording_env, run_recorded_episode
 
     env = make_recording_env(task, True, **env_kwargs)
     try:
         seed, n_action_steps, dead, zero = job
-        return run_recorded_episode(env, policy, seed, rerun, n_action_steps, dead, zero)
+        return run_recorded_episode(env, policy, seed, rerun, n_action_steps, dead, zero, **execution)
     finally:
         env.close()
 
 
-def _evaluate_here(policy, task, jobs, env_kwargs, rerun, done) -> None:
+def _evaluate_here(policy, task, jobs, env_kwargs, rerun, done, execution) -> None:
     from moss_plugins.sim.env import MossSimEnv
 
     first = 0
     if rerun is not None:
-        done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun))
+        done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun, execution))
         first = 1
     if first >= len(jobs):
         return
     env = MossSimEnv(task, **env_kwargs)
     try:
         for i in range(first, len(jobs)):
-            done(i, run_episode(env, policy, *jobs[i]))
+            done(i, run_episode(env, policy, *jobs[i], **execution))
     finally:
         env.close()
 
 
-def _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done) -> None:
+def _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done, execution) -> None:
     """Episodes on forked worker processes; the recorded first episode (if any) runs here meanwhile."""
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
@@ -233,11 +281,11 @@ def _evaluate_pool(policy, task, jobs, env_kwargs, rerun, workers, done) -> None
     ctx = mp.get_context("fork")
     # a forked worker inherits the parent's loaded (and validated) policy: no second load, no pickling
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                               initargs=(policy, task, env_kwargs))
+                               initargs=(policy, task, env_kwargs, execution))
     try:
         futures = {pool.submit(_worker_run, jobs[i]): i for i in range(first, len(jobs))}
         if rerun is not None:
-            done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun))
+            done(0, _record_first(policy, task, jobs[0], env_kwargs, rerun, execution))
         for future, i in futures.items():  # in seed order
             try:
                 rec = future.result()
