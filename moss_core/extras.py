@@ -5,6 +5,7 @@ extra (see ``pyproject.toml``):
 
     [sim]  robosuite, mujoco, trimesh, scipy, rtree, gymnasium   (moss collect / eval / experiment)
     [viz]  rerun-sdk, matplotlib                                  (recordings, plots)
+    [vlm]  transformers, sentencepiece                            (the paligemma backbone)
 
 Code that needs one imports it through :func:`require`, at the point of use, so a missing
 package is one line naming the extra to install rather than a traceback.
@@ -20,6 +21,7 @@ from types import ModuleType
 EXTRA_OF: dict[str, str] = {
     "robosuite": "sim", "mujoco": "sim", "trimesh": "sim", "scipy": "sim", "rtree": "sim", "gymnasium": "sim",
     "rerun": "viz", "matplotlib": "viz",
+    "transformers": "vlm", "sentencepiece": "vlm",
 }
 
 
