@@ -41,8 +41,8 @@ def build(
 
     from moss_core.builder import build_from_config, build_policy, make_config
     from moss_core.model_files import save_model
+    from moss_core.build_table import model_table
     from moss_core.recipe.schema import parse_override
-    from moss_core.report import model_table
 
     with handled():
         if out is not None:
