@@ -57,9 +57,14 @@ def test_unresolvable_paths_are_one_line_errors_naming_the_path(tmp_path):
         resolve_safetensors(tmp_path / "nope.safetensors")
     with pytest.raises(CheckpointError, match=r"holds no model\.safetensors\.index\.json"):
         resolve_safetensors(tmp_path)
-    (tmp_path / "weights.bin").write_bytes(b"")
+    (tmp_path / "weights.npz").write_bytes(b"")
     with pytest.raises(CheckpointError, match="expected a .safetensors file"):
+        resolve_safetensors(tmp_path / "weights.npz")
+    (tmp_path / "weights.bin").write_bytes(b"")  # pickle: refused with how to convert it
+    with pytest.raises(CheckpointError, match="pickle"):
         resolve_safetensors(tmp_path / "weights.bin")
+    (tmp_path / "weights.bin").unlink()
+    (tmp_path / "weights.npz").unlink()
     index = tmp_path / SAFETENSORS_INDEX
     index.write_text(json.dumps({"metadata": {}}))
     with pytest.raises(CheckpointError, match="no 'weight_map'"):
