@@ -52,6 +52,7 @@ def make_config(
     shared_tau: bool = True,
     backbone_kwargs: dict[str, Any] | None = None,
     expert_overrides: dict[str, Any] | None = None,
+    fused_streams: bool = False,
 ) -> MossConfig:
     emb = resolve_embodiment(embodiment)
     specs = resolve_modalities(modalities)
@@ -77,6 +78,7 @@ def make_config(
         action_dim=emb.action.dim,
         state_dim=emb.state.dim,
         horizon=horizon,
+        fused_streams=bool(fused_streams),
     )
 
 
@@ -110,6 +112,7 @@ def build_policy(
     backbone_kwargs: dict[str, Any] | None = None,
     expert_overrides: dict[str, Any] | None = None,
     weights: str | Path | None = None,
+    fused_streams: bool = False,
 ) -> MossModel:
     """Build a MoSS model.
 
@@ -118,6 +121,9 @@ def build_policy(
              config is read from it (``size`` then only names the base the differences are
              recorded against); the streams and backbone stay freshly initialised.  The
              loader's report is kept as ``model.weights_report``.
+    fused_streams: run streams of equal shapes as one batched computation per block
+             (moss_core.fused); the weights are the same either way
+             (``model.use_fused_streams`` switches later).
     """
     loaded, report = None, None
     if weights is not None:
@@ -128,7 +134,7 @@ def build_policy(
         expert_overrides = config_overrides(loaded.config, expert_cls.configs[size])
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
-        backbone_kwargs, expert_overrides,
+        backbone_kwargs, expert_overrides, fused_streams,
     )
     model = build_from_config(config, loaded)
     model.weights_report = report

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV, block_causal_mask, joint_attention
+from moss_core.fused import batch_leaves, flatten, fusable_groups, run_batched
 
 
 @dataclass
@@ -76,6 +77,7 @@ def run_mixture(
     tokens: list[MemberTokens],
     cache: list[LayerKV | None] | None = None,
     capture: bool = False,
+    fuse: Sequence[int] = (),
 ) -> MixtureResult:
     """Run all members through all layers.
 
@@ -86,6 +88,9 @@ def run_mixture(
     cache:   per member LayerKV or None.  When None, K/V of ``static`` members are recorded
              and returned so later denoising steps can pass them back.
     capture: return per joint layer the attention mass between members [B, N, M, M].
+    fuse:    indices of members (MoSS: the physical streams) that may run as one batched
+             computation with the others of equal shapes (moss_core.fused); the result is
+             the per-member one up to float rounding.  Ignored under torch.compile.
     """
     depth = len(members[0].blocks)
     for i, m in enumerate(members):
@@ -109,6 +114,13 @@ def run_mixture(
     mask = full_mask[:, query_rows]  # [B, T, S]
 
     xs = [t.x for t in tokens]
+    if torch.compiler.is_compiling():
+        # dynamo cannot trace vmap over functional_call here ("Cannot access storage of
+        # BatchedTensorImpl", torch 2.13): a compiled graph runs the members one by one
+        fuse = ()
+    groups = [FusedGroup(g, xs, tokens, positions, bounds)
+              for g in fusable_groups(members, xs, [t.cond for t in tokens], fuse)] if fuse else []
+    grouped = {i for g in groups for i in g.indices}
     attention = []
     joint_index = 0
     for layer in range(depth):
@@ -117,22 +129,77 @@ def run_mixture(
         if len(kinds) != 1:
             raise ValueError(f"layer {layer}: members disagree on the block kind (joint vs local)")
         if kinds == {False}:
-            xs = [x if c is not None else b(x, t.cond) for b, x, t, c in zip(blocks, xs, tokens, cached)]
+            xs = [x if (c is not None or i in grouped) else b(x, t.cond)
+                  for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached))]
+            for g in groups:
+                g.forward(blocks)
             continue
-        parts = []
+        parts: list[MemberQKV | None] = [None] * len(members)
         for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached)):
             if c is not None:
-                parts.append(MemberQKV(None, c.k[joint_index], c.v[joint_index]))
-                continue
-            a, e = bounds[i]
-            qkv = b.qkv(x, t.cond, positions[:, a:e])
-            parts.append(qkv)
+                parts[i] = MemberQKV(None, c.k[joint_index], c.v[joint_index])
+            elif i not in grouped:
+                a, e = bounds[i]
+                parts[i] = b.qkv(x, t.cond, positions[:, a:e])
+        for g in groups:
+            g.qkv(blocks, parts)
+        for i, qkv in enumerate(parts):
             if new_cache[i] is not None:
                 new_cache[i].k.append(qkv.k)
                 new_cache[i].v.append(qkv.v)
         outs, mass = joint_attention(parts, mask, capture=capture)
         if mass is not None:
             attention.append(mass)
-        xs = [x if o is None else b.finish(x, o, t.cond) for b, x, o, t in zip(blocks, xs, outs, tokens)]
+        xs = [x if (o is None or i in grouped) else b.finish(x, o, t.cond)
+              for i, (b, x, o, t) in enumerate(zip(blocks, xs, outs, tokens))]
+        for g in groups:
+            g.finish(blocks, outs)
         joint_index += 1
+    for g in groups:
+        for j, i in enumerate(g.indices):
+            xs[i] = g.x[j]
     return MixtureResult(hidden=xs, cache=new_cache if record else list(cached), attention=attention)
+
+
+class FusedGroup:
+    """Members of equal shapes running through the layers as one batched computation.
+
+    x [G, B, T, D] is kept stacked from layer to layer; the conditioning and the RoPE
+    positions are batched once per mixture pass (a leaf every member shares stays shared)."""
+
+    def __init__(self, indices: list[int], xs: list[Tensor | None], tokens: list[MemberTokens], positions: Tensor,
+                 bounds: list[tuple[int, int]]):
+        self.indices = indices
+        self.x = torch.stack([xs[i] for i in indices])  # [G, B, T, D]
+        flat, rebuilds = [], []
+        for i in indices:
+            leaves, rebuild = flatten(tokens[i].cond)
+            flat.append(leaves)
+            rebuilds.append(rebuild)
+        self.cond, self.cond_dims = batch_leaves(flat)
+        self.rebuild_cond = rebuilds[0]
+        self.positions = torch.stack([positions[:, bounds[i][0]:bounds[i][1]] for i in indices])  # [G, B, T]
+
+    def _blocks(self, blocks: Sequence[nn.Module]) -> list[nn.Module]:
+        return [blocks[i] for i in self.indices]
+
+    def forward(self, blocks: Sequence[nn.Module]) -> None:
+        """A local layer: x <- block(x, cond)."""
+        n = len(self.cond)
+        self.x = run_batched(self._blocks(blocks), "forward", [self.x, *self.cond], [0, *self.cond_dims],
+                             lambda v: (v[0], self.rebuild_cond(v[1:1 + n])))
+
+    def qkv(self, blocks: Sequence[nn.Module], parts: list[MemberQKV | None]) -> None:
+        """A joint layer, first half: each member's q [B, T, N, H], k, v into ``parts``."""
+        n = len(self.cond)
+        out = run_batched(self._blocks(blocks), "qkv", [self.x, self.positions, *self.cond], [0, 0, *self.cond_dims],
+                          lambda v: (v[0], self.rebuild_cond(v[2:2 + n]), v[1]))
+        for j, i in enumerate(self.indices):
+            parts[i] = MemberQKV(out.q[j], out.k[j], out.v[j])
+
+    def finish(self, blocks: Sequence[nn.Module], outs: list[Tensor | None]) -> None:
+        """A joint layer, second half: x <- finish(x, this member's attention output)."""
+        n = len(self.cond)
+        attn = torch.stack([outs[i] for i in self.indices])  # [G, B, T, N*H]
+        self.x = run_batched(self._blocks(blocks), "finish", [self.x, attn, *self.cond], [0, 0, *self.cond_dims],
+                             lambda v: (v[0], v[1], self.rebuild_cond(v[2:2 + n])))

@@ -14,6 +14,8 @@ Variants (the paper's baselines and ablations):
                     join the expert's own token sequence (no separate stream)
     "base"          the bare expert, no physical input
 ``future_prediction=False`` keeps the streams but drops the noisy future window and L_phy.
+``fused_streams=True`` runs streams of equal shapes as one batched computation per block
+(moss_core.fused): same weights, same state dict, the same result up to float rounding.
 
 Objective (paper §3.3): L = L_act + lambda_phy * L_phy,
     L_act = || v_psi - target(A_t, eps) ||^2,
@@ -59,6 +61,9 @@ class MossConfig:
     action_dim: int = 0  # the embodiment's action width (<= the expert's padded width)
     state_dim: int = 0
     horizon: int = 16  # H, from the expert config
+    # run streams of equal shapes as one batched computation per block (moss_core.fused); the
+    # weights and the result are those of the per-stream path, so it can differ at load time
+    fused_streams: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -187,6 +192,11 @@ class MossModel(nn.Module):
                 f"padded dims ({ecfg.action_dim}, {ecfg.state_dim})"
             )
 
+    def use_fused_streams(self, on: bool = True) -> "MossModel":
+        """Switch between the per-stream and the fused path (the weights are the same)."""
+        self.config = dataclasses.replace(self.config, fused_streams=bool(on))
+        return self
+
     # -- parameter groups (the recipe freezes by group) ---------------------------------------
     def expert_parameters(self):
         return self.expert.parameters()
@@ -250,7 +260,8 @@ class MossModel(nn.Module):
             past, past_pad, present = self._physical_inputs(batch, m)
             tokens.append(stream.embed(ctx, past, past_pad, present, noisy_futures.get(m), stream_tau[m]))
         all_members = members + [s.member for s in self.streams.values()]
-        result = run_mixture(all_members, tokens, cache=cache, capture=capture)
+        fuse = range(len(members), len(all_members)) if self.config.fused_streams else ()
+        result = run_mixture(all_members, tokens, cache=cache, capture=capture, fuse=fuse)
         v_act = members[ai].readout(result.hidden[ai], tokens[ai])
         v_phy = {}
         if self.config.future_prediction:

@@ -50,8 +50,11 @@ class MossPolicy:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any) -> "MossPolicy":
-        """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir."""
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", fused_streams: bool | None = None,
+                        **kwargs: Any) -> "MossPolicy":
+        """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir.
+        ``fused_streams``: run the streams fused or per stream (None: as the checkpoint was
+        trained; the weights are the same either way)."""
         from moss_core.builder import build_from_config
         from moss_core.model import MossConfig
 
@@ -59,6 +62,8 @@ class MossPolicy:
         if "processor" not in config:
             raise ckpt.CheckpointError(f"{ck}/config.json has no 'processor' (normalisation stats); not a moss train checkpoint")
         model = build_from_config(MossConfig.from_dict(config["model"]))
+        if fused_streams is not None:
+            model.use_fused_streams(fused_streams)
         missing, unexpected = model.load_state_dict(state, strict=False)
         if missing or unexpected:
             raise ckpt.CheckpointError(f"{ck}: weights do not match config: missing {sorted(missing)[:4]}, "

@@ -49,12 +49,18 @@ def read_config(path) -> "MossConfig":
     return MossConfig.from_dict(data.get("model", data))
 
 
-def load_model(path, map_location: str = "cpu"):
-    """Rebuild from config.json and load model.safetensors (strict: every key must match)."""
+def load_model(path, map_location: str = "cpu", fused_streams: bool | None = None):
+    """Rebuild from config.json and load model.safetensors (strict: every key must match).
+    fused_streams: override the saved path choice (None keeps it; the weights are the same)."""
+    import dataclasses
+
     from moss_core.builder import build_from_config
 
     p = Path(path)
-    model = build_from_config(read_config(p))
+    config = read_config(p)
+    if fused_streams is not None:
+        config = dataclasses.replace(config, fused_streams=bool(fused_streams))
+    model = build_from_config(config)
     state = load_file(str(p / WEIGHTS_NAME), device=map_location)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:

@@ -32,6 +32,8 @@ def build(
     weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
+    fused_streams: bool = typer.Option(False, "--fused-streams", help="run streams of equal shapes as one batched "
+                                       "computation per block (same weights; saved in config.json)"),
 ) -> None:
     """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
     import torch
@@ -40,11 +42,12 @@ def build(
     from moss_core.report import model_table
 
     with handled():
-        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
+        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
+                             fused_streams=fused_streams)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
                 model = build_policy(embodiment, modalities, expert, size, backbone, variant,
-                                     not no_future_prediction, weights=weights)
+                                     not no_future_prediction, weights=weights, fused_streams=fused_streams)
             elif out is not None:
                 model = build_from_config(config)
             else:  # nothing needs real memory: count on the meta device

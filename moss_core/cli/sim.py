@@ -85,6 +85,8 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="also record the first episode (seed --seed) "
                                              "to this .rrd: signals, predicted futures, attention, events"),
+        fused_streams: Optional[bool] = typer.Option(None, "--fused-streams/--per-stream", help="run the streams "
+                                                     "fused or one by one (default: as the checkpoint was trained)"),
     ) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
         _check_task(task)
@@ -104,12 +106,12 @@ def register(app: typer.Typer) -> None:
                 bar.update(job, last=f"{ok[0]}/{i + 1} ok" + ("" if rec["success"] else f", last: {rec['failure']}"))
 
             try:
-                if workers > 1:
+                if workers > 1 and fused_streams is None:
                     policy = str(checkpoint)
-                else:
+                else:  # the forked workers inherit a loaded policy
                     from moss_core.policy import MossPolicy
 
-                    policy = MossPolicy.from_checkpoint(checkpoint)
+                    policy = MossPolicy.from_checkpoint(checkpoint, fused_streams=fused_streams)
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                workers=workers, on_episode=tick)
             except (KeyError, ValueError, FileNotFoundError) as exc:
@@ -130,6 +132,6 @@ def register(app: typer.Typer) -> None:
             from moss_core.policy import MossPolicy
             from moss_plugins.sim.recording import record_episode
 
-            rec = record_episode(MossPolicy.from_checkpoint(checkpoint), task, seed, rerun, n_action_steps, dead, zero)
+            rec = record_episode(MossPolicy.from_checkpoint(checkpoint, fused_streams=fused_streams), task, seed, rerun, n_action_steps, dead, zero)
             typer.echo(f"recording of seed {seed} ({'success' if rec['success'] else rec['failure']}) written to "
                        f"{rerun}; open it with: rerun {rerun}")

@@ -104,7 +104,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         embodiment=recipe.embodiment, modalities=modalities, expert=recipe.expert, size=recipe.size,
         backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
-        expert_overrides=dict(recipe.expert_overrides) or None,
+        expert_overrides=dict(recipe.expert_overrides) or None, fused_streams=recipe.fused_streams,
     )
     if recipe.init_from:
         load_init(model, recipe.init_from)

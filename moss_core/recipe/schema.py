@@ -68,6 +68,7 @@ class Recipe:
     variant: str = "moss"
     future_prediction: bool = True
     shared_tau: bool = True
+    fused_streams: bool = False  # streams of equal shapes as one batched computation (same weights)
     one_stage: bool = False
     stage1: StageConfig = field(default_factory=StageConfig)
     stage2: StageConfig = field(default_factory=StageConfig)
