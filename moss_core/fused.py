@@ -98,7 +98,7 @@ def batch_leaves(per_member: list[list[Any]]) -> tuple[list[Any], list[int | Non
 
 
 # -- grouping ---------------------------------------------------------------------------------
-_BLOCK_SIGNATURES: "weakref.WeakKeyDictionary[nn.Module, tuple]" = weakref.WeakKeyDictionary()
+_BLOCK_SIGNATURES: weakref.WeakKeyDictionary[nn.Module, tuple] = weakref.WeakKeyDictionary()
 
 
 def block_signature(block: nn.Module) -> tuple:
@@ -147,7 +147,7 @@ class _Method(nn.Module):
         return tuple(leaves)
 
 
-_STACK_CACHE: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionary()
+_STACK_CACHE: weakref.WeakKeyDictionary[nn.Module, dict] = weakref.WeakKeyDictionary()
 
 
 def stacked_state(blocks: Sequence[nn.Module]) -> dict[str, Tensor]:

@@ -12,7 +12,7 @@
 import pytest
 import torch
 
-import moss_core.mixture as mixture
+from moss_core import mixture
 from moss_core.builder import build_policy, example_batch
 from moss_core.experts.pi0.config import GemmaConfig
 from moss_core.experts.pi0.modeling import PI0Stream
@@ -89,7 +89,7 @@ def test_checkpoints_load_on_either_path(expert_name, tmp_path):
     assert fused.config.fused_streams and not loop.config.fused_streams
     assert list(fused.state_dict()) == list(loop.state_dict())
     batch = example_batch(loop, 1, generator=torch.Generator().manual_seed(0))
-    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(5)
     close(fused.sample(batch, generator=g()).actions, loop.sample(batch, generator=g()).actions)
     fused.save_pretrained(tmp_path / "fused")  # and back: a fused model's checkpoint on the per-stream path
     back = load_model(tmp_path / "fused", fused_streams=False).eval()
@@ -103,7 +103,7 @@ def test_masked_stream_on_the_fused_path_equals_its_absence(expert_name):
     fewer.load_state_dict({k: v for k, v in full.state_dict().items() if not k.startswith("streams.wrench.")})
     batch = example_batch(full, 3, generator=torch.Generator().manual_seed(0))
     batch["observation.wrench.present"] = torch.zeros(3, dtype=torch.bool)
-    g = lambda: torch.Generator().manual_seed(6)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(6)
     masked, absent = full.sample(batch, generator=g()), fewer.sample(batch, generator=g())
     close(masked.actions, absent.actions)
     batch["observation.wrench.present"] = torch.ones(3, dtype=torch.bool)
@@ -124,7 +124,7 @@ def test_members_fuse_only_with_members_of_equal_shapes():
 def test_inference_cache_follows_parameter_updates(expert_name):
     model = build(expert_name, fused_streams=True).eval()
     batch = example_batch(model, 1, generator=torch.Generator().manual_seed(0))
-    g = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(7)
     before = model.sample(batch, generator=g()).actions  # fills the cache
     with torch.no_grad():
         for p in model.streams.parameters():
