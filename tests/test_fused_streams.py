@@ -158,3 +158,22 @@ def test_torch_compile_runs_both_paths(expert):
             close(act, eager_act)
             for m in futs:
                 close(phy[m], eager_phy[m])
+
+
+# -- FLOP counting (moss_core.report) ----------------------------------------------------------
+@pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
+def test_flop_split_is_the_same_on_real_and_meta_tensors_and_adds_up(expert):
+    from moss_core.builder import build_from_config
+    from moss_core.report import count_flops
+
+    real = build(expert, ("tactile", "torque"))
+    with torch.device("meta"):
+        meta = build_from_config(real.config)
+        bare = build_from_config(build(expert, ()).config)
+    on_real, on_meta = count_flops(real), count_flops(meta)
+    assert on_real == on_meta  # with --out (real tensors) and without (meta): one method
+    assert all(f > 0 for f in on_real.streams.values())
+    bare_count = count_flops(bare)
+    assert bare_count.streams == {}
+    assert on_real.bare + sum(on_real.streams.values()) == on_real.total
+    assert on_real.bare == bare_count.total  # the streams' shares are exactly what they add

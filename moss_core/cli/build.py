@@ -53,8 +53,10 @@ def build(
             else:  # nothing needs real memory: count on the meta device
                 with torch.device("meta"):
                     model = build_from_config(config)
-        console.print(model_table(model, context_tokens=context_tokens, weights_report=model.weights_report
-                                  if weights is not None else None))
+        with console.status("counting FLOPs per action chunk (on the meta device)..."):
+            table = model_table(model, context_tokens=context_tokens,
+                                weights_report=model.weights_report if weights is not None else None)
+        console.print(table)
         if out is not None:
             with console.status(f"writing {out}..."):
                 model.save_pretrained(out)
