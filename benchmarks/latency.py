@@ -1,0 +1,200 @@
+"""Per-chunk inference latency of MoSS against the bare expert, loop vs fused, eager vs compiled.
+
+    python benchmarks/latency.py [--quick] [--threads 1] [--repeats 15] [--warmup 3]
+                                 [--experts gr00t_n15,pi0] [--batches 1,32] [--streams 0,1,2,3,4]
+                                 [--no-compile] [--no-full] [--out benchmarks/results/latency.json]
+
+Cases: for each expert at small size, batch 1 and 32, the bare expert and +1..+4 streams
+(tactile, torque, wrench, force on a robosuite_panda with a fourth sensor), each on the
+per-stream path ("loop") and the fused path, eager and torch.compile'd; then full size at
+batch 1 with 0 and 2 streams (eager, loop and fused).
+
+Method: every case is built once and warmed up (``--warmup`` chunks; compiled cases compile
+there); then ``--repeats`` rounds run one chunk of *every* case per round, in a shuffled
+order, so a slow spell of the machine hits all cases alike.  Reported: the median ms per
+chunk and the spread (interquartile range), the latency ratio to the bare expert of the same
+expert/size/batch/mode, and beside it the FLOP ratio counted by ``moss_core.report.count_flops``
+(batch 1; FLOPs scale linearly in the batch).  A load average above 0.5 prints a warning:
+numbers from a busy machine are not worth publishing.
+
+On CUDA (when present) the same cases run under bf16 autocast, timed with synchronisation.
+--quick: gr00t_n15 only, batch 1, 0 and 2 streams, eager, 5 repeats, no full size (a check
+that the script works, not a measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import random
+import statistics
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from moss_core.builder import build_policy, example_batch, resolve_embodiment
+from moss_core.io import atomic_write_json
+from moss_core.report import count_flops
+from moss_core.specs import SensorSpec
+
+STREAMS = ("tactile", "torque", "wrench", "force")
+
+
+def embodiment_with_four_sensors():
+    """robosuite_panda plus a 6-d force sensor, so +4 streams can be built."""
+    emb = resolve_embodiment("robosuite_panda")
+    sensors = dict(emb.sensors)
+    sensors.setdefault("force", SensorSpec(modality="force", dim=6))
+    return dataclasses.replace(emb, sensors=sensors)
+
+
+@dataclasses.dataclass
+class Case:
+    expert: str
+    size: str
+    batch: int
+    streams: int
+    fused: bool
+    compiled: bool
+    run: object = None  # () -> None, one chunk
+    flops: int = 0
+    times: list = dataclasses.field(default_factory=list)
+
+    @property
+    def mode(self) -> str:
+        return ("fused" if self.fused else "loop") + (" compiled" if self.compiled else "")
+
+    @property
+    def key(self) -> tuple:
+        return (self.expert, self.size, self.batch, self.mode)
+
+
+def make_run(model, batch, device, compiled: bool):
+    """A closure running one chunk: observe + every denoising step, synchronised on CUDA."""
+    sample = model.sample
+    if compiled:
+        velocity = torch.compile(model.velocity, dynamic=False)
+        model.velocity = velocity  # sample() calls self.velocity: compile the per-step function
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+    gen = torch.Generator(device=device)
+
+    def run():
+        gen.manual_seed(0)
+        with autocast:
+            sample(batch, generator=gen)
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return run
+
+
+def build_case(case: Case, emb, device, flop_cache: dict) -> None:
+    mods = list(STREAMS[: case.streams])
+    torch.manual_seed(0)
+    model = build_policy(emb, mods, expert=case.expert, size=case.size, backbone_kwargs={"env_dim": 12},
+                         fused_streams=case.fused).to(device).eval()
+    key = (case.expert, case.size, case.streams)
+    if key not in flop_cache:
+        flop_cache[key] = count_flops(model).total
+    case.flops = flop_cache[key] * case.batch
+    batch = example_batch(model, case.batch, generator=torch.Generator(device=device).manual_seed(0))
+    case.run = make_run(model, batch, device, case.compiled)
+
+
+def cases_for(args) -> list[Case]:
+    out = []
+    for expert in args.experts:
+        for batch in args.batches:
+            for n in args.streams:
+                for compiled in ([False] if args.no_compile else [False, True]):
+                    for fused in ([False] if n < 2 else [False, True]):  # fusing needs two streams
+                        out.append(Case(expert, "small", batch, n, fused, compiled))
+    if not args.no_full:
+        for expert in args.experts:
+            for n in (0, 2):
+                for fused in ([False] if n < 2 else [False, True]):
+                    out.append(Case(expert, "full", 1, n, fused, False))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a fast check of the script, not a measurement")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--experts", default="gr00t_n15,pi0")
+    ap.add_argument("--batches", default="1,32")
+    ap.add_argument("--streams", default="0,1,2,3,4")
+    ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--no-full", action="store_true")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/latency.json"))
+    args = ap.parse_args()
+    if args.quick:
+        args.experts, args.batches, args.streams = "gr00t_n15", "1", "0,2"
+        args.no_compile, args.no_full, args.repeats, args.warmup = True, True, 5, 1
+    args.experts = args.experts.split(",")
+    args.batches = [int(b) for b in args.batches.split(",")]
+    args.streams = [int(n) for n in args.streams.split(",")]
+    console = Console(width=None if os.isatty(1) else 170)
+    load = os.getloadavg()[0]
+    if load > 0.5:
+        console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: the machine is busy, these timings "
+                      "are not fit to publish")
+    torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    emb = embodiment_with_four_sensors()
+    cases, flop_cache = cases_for(args), {}
+    with console.status("building and warming up..."):
+        for c in cases:
+            build_case(c, emb, device, flop_cache)
+            for _ in range(args.warmup):
+                c.run()
+    rng = random.Random(0)
+    with console.status("timing (interleaved rounds)..."):
+        for _ in range(args.repeats):
+            order = list(cases)
+            rng.shuffle(order)
+            for c in order:
+                t0 = time.perf_counter()
+                c.run()
+                c.times.append((time.perf_counter() - t0) * 1e3)
+    bare = {c.key: c for c in cases if c.streams == 0}
+    bare.update({(c.expert, c.size, c.batch, m): c for c in cases if c.streams == 0
+                 for m in ("fused", "fused compiled")})  # the bare expert has no fused variant
+    where = f"{device.type}" + (", bf16 autocast" if device.type == "cuda" else f", {args.threads} thread(s)")
+    table = Table(title=f"ms per action chunk ({where}, median of {args.repeats} interleaved rounds, "
+                        f"load {load:.2f} at start)")
+    for col in ("expert", "size", "batch", "streams", "path", "ms/chunk", "IQR", "x bare", "FLOP x bare",
+                "latency / FLOP ratio", "loop / fused"):
+        table.add_column(col, justify="left" if col in ("expert", "size", "path") else "right")
+    rows = []
+    by_key = {(c.expert, c.size, c.batch, c.streams, c.mode): c for c in cases}
+    for c in cases:
+        med = statistics.median(c.times)
+        q = statistics.quantiles(c.times, n=4) if len(c.times) > 1 else [med, med, med]
+        ref = bare[c.key]
+        ref_med = statistics.median(ref.times)
+        lat_ratio, flop_ratio = med / ref_med, c.flops / ref.flops
+        loop = by_key.get((c.expert, c.size, c.batch, c.streams, c.mode.replace("fused", "loop")))
+        speedup = statistics.median(loop.times) / med if c.fused and loop is not None else None
+        rows.append({"expert": c.expert, "size": c.size, "batch": c.batch, "streams": c.streams, "path": c.mode,
+                     "ms_median": med, "ms_q1": q[0], "ms_q3": q[2], "x_bare": lat_ratio, "flop_x_bare": flop_ratio,
+                     "flops": c.flops, "loop_over_fused": speedup})
+        table.add_row(c.expert, c.size, str(c.batch), f"+{c.streams}" if c.streams else "bare", c.mode,
+                      f"{med:.1f}", f"{q[2] - q[0]:.1f}", f"{lat_ratio:.2f}", f"{flop_ratio:.2f}",
+                      f"{lat_ratio / flop_ratio:.2f}", "" if speedup is None else f"{speedup:.2f}")
+    console.print(table)
+    atomic_write_json(args.out, {"device": where, "load_average": load, "torch": torch.__version__,
+                                 "repeats": args.repeats, "rows": rows})
+    console.print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
