@@ -84,7 +84,7 @@ def step_memory(expert: str, size: str, batch: int, stage: str, device: str) -> 
     ids = {id(p) for p in trainable}
     for p in model.parameters():
         p.requires_grad_(id(p) in ids)
-    size_of = lambda ts: sum(t.numel() * t.element_size() for t in ts)  # noqa: E731
+    size_of = lambda ts: sum(t.numel() * t.element_size() for t in ts)
     params, grads = size_of(model.parameters()), size_of(trainable)
     adam = sum(2 * p.numel() * 4 for p in trainable)
     param_ids = {id(p) for p in model.parameters()}
