@@ -23,7 +23,27 @@ import numpy as np
 import torch
 
 from moss_core.data.normalize import Normalizer
-from moss_core.recipe import checkpoint as ckpt
+from moss_core.io import CheckpointError
+from moss_core.model_files import load_model_files, read_model_files
+
+
+class ObservationError(ValueError):
+    """An observation the policy cannot use: wrong size, not numbers, NaN/inf; names the key (one line)."""
+
+
+def observation_vector(key: str, value: Any, dim: int | None, hint: str = "") -> np.ndarray:
+    """``value`` as a finite float32 vector [dim]; anything else is an ObservationError naming ``key``."""
+    try:
+        x = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ObservationError(f"'{key}' is not numeric (got {type(value).__name__})") from None
+    if dim is not None and dim > 0 and x.size != dim:
+        raise ObservationError(f"'{key}' has {x.size} values (shape {list(x.shape)}), the policy expects {dim}")
+    x = x.reshape(-1)
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        raise ObservationError(f"'{key}' holds NaN/inf at channel(s) {bad[:8].tolist()}{hint}")
+    return x
 
 
 @dataclass
@@ -35,8 +55,14 @@ class PolicyOutput:
 
 
 class MossPolicy:
+    NOISE_MODES = ("call", "episode")
+
     def __init__(self, model: torch.nn.Module, normalizer: Normalizer, device: str | torch.device = "cpu",
-                 num_steps: int | None = None, seed: int = 0, capture: bool = False, source: Path | None = None):
+                 num_steps: int | None = None, seed: int = 0, capture: bool = False, source: Path | None = None,
+                 noise: str = "call"):
+        if noise not in self.NOISE_MODES:
+            raise ValueError(f"noise must be one of {', '.join(self.NOISE_MODES)}, got {noise!r}")
+        self.noise = noise
         self.model = model.to(device).eval()
         self.normalizer = normalizer
         self.device = torch.device(device)
@@ -55,26 +81,30 @@ class MossPolicy:
         """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir.
         ``fused_streams``: run the streams fused or per stream (None: as the checkpoint was
         trained; the weights are the same either way)."""
-        from moss_core.builder import build_from_config
-        from moss_core.model import MossConfig
+        files = read_model_files(path)
+        if "processor" not in files.config:
+            raise CheckpointError(f"{files.folder}/config.json has no 'processor' (normalisation stats); "
+                                  "not a moss train checkpoint")
+        model = load_model_files(files, fused_streams)
+        seed = int(files.config.get("recipe", {}).get("seed", 0))
+        return cls(model, Normalizer.from_dict(files.config["processor"]), device=device, seed=seed,
+                   source=files.folder, **kwargs)
 
-        state, config, ck = ckpt.read_checkpoint(path)
-        if "processor" not in config:
-            raise ckpt.CheckpointError(f"{ck}/config.json has no 'processor' (normalisation stats); not a moss train checkpoint")
-        model = build_from_config(MossConfig.from_dict(config["model"]))
-        if fused_streams is not None:
-            model.use_fused_streams(fused_streams)
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ckpt.CheckpointError(f"{ck}: weights do not match config: missing {sorted(missing)[:4]}, "
-                                       f"unexpected {sorted(unexpected)[:4]}")
-        seed = int(config.get("recipe", {}).get("seed", 0))
-        return cls(model, Normalizer.from_dict(config["processor"]), device=device, seed=seed, source=ck, **kwargs)
+    def reset(self, seed: int | None = None) -> None:
+        """Start of an episode: forget the past windows, restart the sampling noise.
 
-    def reset(self) -> None:
-        """Start of an episode: forget the past windows, restart the sampling noise."""
+        ``seed`` (e.g. the episode's env seed) gives each episode its own noise stream, drawn
+        from (policy seed, seed); without it every episode restarts the policy seed's stream.
+        With ``noise="episode"`` every re-plan of the episode starts the flow from the *same*
+        noise x_0 (eps ~ N(0, I)): the sampled chunk is then a deterministic function of the
+        observation, so where the demonstrations are multimodal (a guess of a hidden value:
+        left or right) successive re-plans keep to one mode instead of re-drawing it each chunk."""
         self._past: dict[str, deque[np.ndarray]] = {m: deque(maxlen=self.horizon) for m in self.modalities}
-        self._generator.manual_seed(self.seed)
+        if seed is None:
+            self._episode_seed = int(self.seed)
+        else:
+            self._episode_seed = int(np.random.SeedSequence([int(self.seed), int(seed)]).generate_state(1)[0])
+        self._generator.manual_seed(self._episode_seed)
 
     # -- one control step ----------------------------------------------------------------------
     def _window(self, m: str, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +117,12 @@ class MossPolicy:
         return np.stack(rows), pad
 
     def build_batch(self, obs: Mapping[str, Any], dead: Iterable[str] = ()) -> dict[str, Any]:
-        """One observation -> a normalised batch of 1 (updates the past-window buffers)."""
+        """One observation -> a normalised batch of 1 (updates the past-window buffers).
+
+        Every input is checked before any state changes: key, size and finiteness, so a bad
+        frame raises ObservationError and never enters a past window.  A ``dead`` sensor's
+        reading is never read: its stream sees zeros and is masked out.
+        """
         dead = set(dead)
         unknown = dead - set(self.modalities)
         if unknown:
@@ -95,27 +130,40 @@ class MossPolicy:
         if "observation.state" not in obs:
             raise KeyError("observation needs 'observation.state'")
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))[None]  # noqa: E731
-        raw: dict[str, Any] = {"observation.state": t(obs["observation.state"]), "task": [str(obs.get("task", ""))]}
         cfg = self.model.config
-        if cfg.backbone == "lowdim" and cfg.backbone_kwargs.get("env_dim"):
-            if "observation.environment_state" not in obs:
-                raise KeyError("this policy's lowdim backbone needs 'observation.environment_state'")
-            raw["observation.environment_state"] = t(obs["observation.environment_state"])
-        for k, v in obs.items():
-            if k.startswith("observation.images.") or k in ("observation.vlm_features", "observation.vlm_mask"):
-                x = torch.as_tensor(np.asarray(v))[None]
-                if k.startswith("observation.images.") and x.dtype == torch.uint8:
-                    x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
-                raw[k] = x
-        for m in self.modalities:
+        state = observation_vector("observation.state", obs["observation.state"], cfg.state_dim or None)
+        raw: dict[str, Any] = {"observation.state": t(state), "task": [str(obs.get("task", ""))]}
+        for inp in self.model.backbone.inputs():  # what the backbone declares it reads
+            if inp.key not in obs:
+                if inp.required:
+                    raise KeyError(f"this policy's {cfg.backbone} backbone needs '{inp.key}'")
+                continue
+            if inp.kind == "vector":
+                size = int(np.prod(inp.shape)) if inp.shape and -1 not in inp.shape else None
+                raw[inp.key] = t(observation_vector(inp.key, obs[inp.key], size).reshape(inp.shape or (-1,)))
+                continue
+            x = torch.as_tensor(np.asarray(obs[inp.key]))[None]
+            if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                raise ObservationError(f"'{inp.key}' holds NaN/inf")
+            if inp.kind == "image" and x.dtype == torch.uint8:
+                x = x.permute(0, 3, 1, 2).float() / 255.0  # [1, h, w, 3] -> [1, 3, h, w] in [0, 1]
+            raw[inp.key] = x
+        frames: dict[str, np.ndarray | None] = {}
+        for m, d in zip(self.modalities, cfg.modality_dims):
             key = f"observation.{m}"
-            if key not in obs:
-                if m not in dead:
-                    raise KeyError(f"observation has no '{key}'; pass dead=('{m}',) if the sensor failed")
-                frame = np.zeros(cfg.modality_dims[self.modalities.index(m)], dtype=np.float32)
+            if m in dead:
+                frames[m] = None  # the reading, if any, is never read
+            elif key not in obs:
+                raise KeyError(f"observation has no '{key}'; pass dead=('{m}',) if the sensor failed")
             else:
-                frame = np.asarray(obs[key], dtype=np.float32).reshape(-1)
-            past, pad = self._window(m, frame)
+                frames[m] = observation_vector(key, obs[key], int(d), f"; pass dead=('{m}',) if the sensor failed")
+        for m, d in zip(self.modalities, cfg.modality_dims):  # all checked: now the windows move
+            key = f"observation.{m}"
+            if frames[m] is None:
+                self._past[m].clear()  # m_{t-H+1:t} of a failed sensor is all padding, zeros
+                past, pad = np.zeros((self.horizon, int(d)), np.float32), np.ones(self.horizon, bool)
+            else:
+                past, pad = self._window(m, frames[m])
             raw[f"{key}.past"] = t(past)
             raw[f"{key}.past_is_pad"] = torch.from_numpy(pad)[None]
             raw[f"{key}.present"] = torch.tensor([m not in dead])
@@ -125,6 +173,8 @@ class MossPolicy:
     @torch.no_grad()
     def predict_action(self, obs: Mapping[str, Any], dead: Iterable[str] = ()) -> PolicyOutput:
         batch = self.build_batch(obs, dead)
+        if self.noise == "episode":
+            self._generator.manual_seed(self._episode_seed)  # the same x_0 at every re-plan
         s = self.model.sample(batch, generator=self._generator, num_steps=self.num_steps, capture=self.capture)
         actions = self.normalizer.unnormalize_key("action", s.actions.float())[0]
         futures = {}

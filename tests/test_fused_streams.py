@@ -17,7 +17,7 @@ from moss_core.builder import build_policy, example_batch
 from moss_core.experts.pi0.config import GemmaConfig
 from moss_core.experts.pi0.modeling import PI0Stream
 from moss_core.fused import fusable_groups
-from moss_core.weights import load_model
+from moss_core.model_files import load_model, save_model
 
 EXPERTS = ["tiny", "gr00t_n15", "pi0"]
 STREAMS = ("tactile", "torque", "wrench")
@@ -84,14 +84,14 @@ def test_fused_equals_per_stream_loss_gradients_and_sample(expert_name, monkeypa
 
 def test_checkpoints_load_on_either_path(expert_name, tmp_path):
     loop = build(expert_name).eval()
-    loop.save_pretrained(tmp_path / "loop")
+    save_model(loop, tmp_path / "loop")
     fused = load_model(tmp_path / "loop", fused_streams=True).eval()
     assert fused.config.fused_streams and not loop.config.fused_streams
     assert list(fused.state_dict()) == list(loop.state_dict())
     batch = example_batch(loop, 1, generator=torch.Generator().manual_seed(0))
     g = lambda: torch.Generator().manual_seed(5)
     close(fused.sample(batch, generator=g()).actions, loop.sample(batch, generator=g()).actions)
-    fused.save_pretrained(tmp_path / "fused")  # and back: a fused model's checkpoint on the per-stream path
+    save_model(fused, tmp_path / "fused")  # and back: a fused model's checkpoint on the per-stream path
     back = load_model(tmp_path / "fused", fused_streams=False).eval()
     assert not back.config.fused_streams
     close(back.sample(batch, generator=g()).actions, loop.sample(batch, generator=g()).actions)

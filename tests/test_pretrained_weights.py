@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from moss_core.builder import build_policy, example_batch
-from moss_core.model import MossModel
+from moss_core.model_files import load_model, save_model
 from moss_core.registry import REGISTRY
 
 SAVERS = {
@@ -45,8 +45,8 @@ def test_weights_with_streams_save_and_reload_bit_identical(checkpoint, tmp_path
     name, reference, path = checkpoint
     model = build_policy("robosuite_panda", ["tactile", "torque"], expert=name, weights=path,
                          backbone_kwargs={"env_dim": 6})
-    model.save_pretrained(tmp_path / "moss")
-    again = MossModel.from_pretrained(tmp_path / "moss")
+    save_model(model, tmp_path / "moss")
+    again = load_model(tmp_path / "moss")
     ref_state = reference.state_dict()
     got = {k[len("expert."):]: v for k, v in again.state_dict().items() if k.startswith("expert.")}
     assert got.keys() == ref_state.keys() and all(torch.equal(got[k], ref_state[k]) for k in got)

@@ -26,14 +26,25 @@ OSC_KP = (1500.0, 1500.0, 1500.0, 300.0, 300.0, 300.0)
 OSC_MAX_DELTA = (0.03, 0.03, 0.03, 0.2, 0.2, 0.2)  # m and rad per control step at input 1
 
 
+GRIP_DEADBAND = 0.5  # |gripper command| below this holds the fingers' target
+
+
 class FinePandaGripper(PandaGripper):
     """Panda gripper whose command moves 0.1 of its range per control step (stock: 0.2),
 
-    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range)."""
+    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range).
+
+    The command is ternary with a dead band: > GRIP_DEADBAND closes, < -GRIP_DEADBAND opens,
+    anything between holds.  robosuite's Panda gripper acts on sign(command), so "hold" needs an
+    exact 0.0, which a learned (regressed, sampled) action never is."""
 
     @property
     def speed(self):
         return 0.1
+
+    def format_action(self, action):
+        action = np.asarray(action, dtype=float)
+        return super().format_action(np.where(np.abs(action) >= GRIP_DEADBAND, np.sign(action), 0.0))
 
 
 GRIPPER_MAPPING.setdefault("FinePandaGripper", FinePandaGripper)
@@ -51,7 +62,7 @@ class MossTableEnv(ManipulationEnv):
 
     def __init__(self, task, control_freq: int = 20, render: bool = False, camera_size: int = 84, seed=None):
         self.task = task
-        self.substep_hooks: list = []  # called before every physics substep (sensor filters)
+        self.substep_hooks: list = []  # called after every physics substep (sensor filters), see _update_observables
         self.table_offset = np.array((0.0, 0.0, TABLE_TOP_Z))
         super().__init__(
             robots="Panda",
@@ -89,8 +100,18 @@ class MossTableEnv(ManipulationEnv):
         super()._setup_references()
         self.task.setup_references(self)
 
-    def _pre_action(self, action, policy_step=False):
-        super()._pre_action(action, policy_step)
+    def _update_observables(self, force=False):
+        """robosuite calls this after every physics substep (``sim.step2()``) and, with force=True, at reset.
+
+        Substep hooks (the task's force accumulators, then the sensor adapters in modality order) run
+        here, after ``mj_step2``, because only then do ``data.contact`` and ``data.efc_force`` describe
+        the same solve.  robosuite's ``lite_physics`` splits each substep into ``mj_step1`` (collision:
+        a new contact list) -> ``_pre_action`` (ctrl) -> ``mj_step2`` (constraint solve); read in
+        ``_pre_action``, ``mj_contactForce`` indexed last substep's ``efc_force`` with this substep's
+        contact addresses and reported up to 63 kN on a pad that holds a block with 5 N."""
+        super()._update_observables(force)
+        if force:
+            return
         self.task.substep_update(self)  # every physics substep: forces the control-rate view would alias
         for hook in self.substep_hooks:
             hook()
