@@ -192,7 +192,7 @@ class MossModel(nn.Module):
                 f"padded dims ({ecfg.action_dim}, {ecfg.state_dim})"
             )
 
-    def use_fused_streams(self, on: bool = True) -> "MossModel":
+    def use_fused_streams(self, on: bool = True) -> MossModel:
         """Switch between the per-stream and the fused path (the weights are the same)."""
         self.config = dataclasses.replace(self.config, fused_streams=bool(on))
         return self
