@@ -84,9 +84,12 @@ def read_model_files(path: str | Path, map_location: str = "cpu") -> ModelFiles:
     return ModelFiles(folder, config, state)
 
 
-def load_model_files(files: ModelFiles) -> MossModel:
-    """Rebuild the model of ``files`` from its config and load every tensor (strict)."""
+def load_model_files(files: ModelFiles, fused_streams: bool | None = None) -> MossModel:
+    """Rebuild the model of ``files`` from its config and load every tensor (strict).
+    ``fused_streams`` overrides the saved path choice (None keeps it; the weights are the same)."""
     model = build_from_config(files.model_config)
+    if fused_streams is not None:
+        model.use_fused_streams(fused_streams)
     missing, unexpected = model.load_state_dict(files.state, strict=False)
     if missing or unexpected:
         raise CheckpointError(
@@ -96,9 +99,10 @@ def load_model_files(files: ModelFiles) -> MossModel:
     return model
 
 
-def load_model(path: str | Path, map_location: str = "cpu") -> MossModel:
-    """A model folder, run checkpoint or run dir -> the MossModel it holds (strict: every key must match)."""
-    return load_model_files(read_model_files(path, map_location))
+def load_model(path: str | Path, map_location: str = "cpu", fused_streams: bool | None = None) -> MossModel:
+    """A model folder, run checkpoint or run dir -> the MossModel it holds (strict: every key must match);
+    ``fused_streams`` as in ``load_model_files``."""
+    return load_model_files(read_model_files(path, map_location), fused_streams)
 
 
 def load_parts(model: torch.nn.Module, path: str | Path, prefixes: Iterable[str]) -> list[str]:

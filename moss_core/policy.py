@@ -76,13 +76,16 @@ class MossPolicy:
         self.reset()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs: Any) -> "MossPolicy":
-        """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir."""
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", fused_streams: bool | None = None,
+                        **kwargs: Any) -> "MossPolicy":
+        """``path``: a run dir (uses final/, else the latest step checkpoint) or a checkpoint dir.
+        ``fused_streams``: run the streams fused or per stream (None: as the checkpoint was
+        trained; the weights are the same either way)."""
         files = read_model_files(path)
         if "processor" not in files.config:
             raise CheckpointError(f"{files.folder}/config.json has no 'processor' (normalisation stats); "
                                   "not a moss train checkpoint")
-        model = load_model_files(files)
+        model = load_model_files(files, fused_streams)
         seed = int(files.config.get("recipe", {}).get("seed", 0))
         return cls(model, Normalizer.from_dict(files.config["processor"]), device=device, seed=seed,
                    source=files.folder, **kwargs)

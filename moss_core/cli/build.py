@@ -35,6 +35,8 @@ def build(
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
     force: bool = typer.Option(False, "--force", help="replace a model or trained run already in --out"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
+    fused_streams: bool = typer.Option(False, "--fused-streams", help="run streams of equal shapes as one batched "
+                                       "computation per block (same weights; saved in config.json)"),
 ) -> None:
     """Build a MoSS model around an action expert and print its streams, parameters and FLOPs."""
     import torch
@@ -49,18 +51,22 @@ def build(
             check_out_folder(out, force)  # before any building: refuse or fail fast
         overrides = dict(parse_override(o) for o in expert_override or []) or None
         config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
-                             expert_overrides=None if weights is not None else overrides)
+                             expert_overrides=None if weights is not None else overrides,
+                             fused_streams=fused_streams)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
                 model = build_policy(embodiment, modalities, expert, size, backbone, variant,
-                                     not no_future_prediction, expert_overrides=overrides, weights=weights)
+                                     not no_future_prediction, expert_overrides=overrides, weights=weights,
+                                     fused_streams=fused_streams)
             elif out is not None:
                 model = build_from_config(config)
             else:  # nothing needs real memory: count on the meta device
                 with torch.device("meta"):
                     model = build_from_config(config)
-        console.print(model_table(model, context_tokens=context_tokens, weights_report=model.weights_report
-                                  if weights is not None else None))
+        with console.status("counting FLOPs per action chunk (on the meta device)..."):
+            table = model_table(model, context_tokens=context_tokens,
+                                weights_report=model.weights_report if weights is not None else None)
+        console.print(table)
         if out is not None:
             with console.status(f"writing {out}..."):
                 save_model(model, out)

@@ -95,6 +95,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
         expert_overrides=dict(recipe.expert_overrides) or None, weights=recipe.weights or None,
+        fused_streams=recipe.fused_streams,
     )
     inputs = model.backbone.inputs()
     check_keys(features, [i.key for i in inputs if i.required], root)

@@ -103,6 +103,8 @@ def register(app: typer.Typer) -> None:
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality for the env to observe "
                                            "(the checkpoint's embodiment and streams are always there)"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
+        fused_streams: Optional[bool] = typer.Option(None, "--fused-streams/--per-stream", help="run the streams "
+                                                     "fused or one by one (default: as the checkpoint was trained)"),
     ) -> None:
         """Closed-loop success rate of a trained policy (95% Wilson interval, failure reasons)."""
         _quiet(verbose)
@@ -116,7 +118,7 @@ def register(app: typer.Typer) -> None:
 
         try:  # in this process, before any worker starts: a broken checkpoint is one line, at once
             with handled():
-                policy = MossPolicy.from_checkpoint(checkpoint)
+                policy = MossPolicy.from_checkpoint(checkpoint, fused_streams=fused_streams)
         except typer.Exit:
             raise
         except Exception as exc:  # a corrupt file the loader does not name (safetensors, torch)
