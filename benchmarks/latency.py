@@ -13,7 +13,7 @@ Method: every case is built once and warmed up (``--warmup`` chunks; compiled ca
 there); then ``--repeats`` rounds run one chunk of *every* case per round, in a shuffled
 order, so a slow spell of the machine hits all cases alike.  Reported: the median ms per
 chunk and the spread (interquartile range), the latency ratio to the bare expert of the same
-expert/size/batch/mode, and beside it the FLOP ratio counted by ``moss_core.report.count_flops``
+expert/size/batch/mode, and beside it the FLOP ratio counted by ``moss_core.build_table.count_flops``
 (batch 1; FLOPs scale linearly in the batch).  A load average above 0.5 prints a warning:
 numbers from a busy machine are not worth publishing.
 
@@ -39,7 +39,7 @@ from rich.table import Table
 
 from moss_core.builder import build_policy, example_batch, resolve_embodiment
 from moss_core.io import atomic_write_json
-from moss_core.report import count_flops
+from moss_core.build_table import count_flops
 from moss_core.specs import SensorSpec
 
 STREAMS = ("tactile", "torque", "wrench", "force")

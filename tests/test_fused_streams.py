@@ -163,11 +163,11 @@ def test_torch_compile_runs_both_paths(expert):
                 close(phy[m], eager_phy[m])
 
 
-# -- FLOP counting (moss_core.report) ----------------------------------------------------------
+# -- FLOP counting (moss_core.build_table) ----------------------------------------------------------
 @pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
 def test_flop_split_is_the_same_on_real_and_meta_tensors_and_adds_up(expert):
     from moss_core.builder import build_from_config
-    from moss_core.report import count_flops
+    from moss_core.build_table import count_flops
 
     real = build(expert, ("tactile", "torque"))
     with torch.device("meta"):
