@@ -76,6 +76,7 @@ def run_mixture(
     tokens: list[MemberTokens],
     cache: list[LayerKV | None] | None = None,
     capture: bool = False,
+    read_gates: Sequence[Tensor | None] | None = None,
 ) -> MixtureResult:
     """Run all members through all layers.
 
@@ -86,11 +87,21 @@ def run_mixture(
     cache:   per member LayerKV or None.  When None, K/V of ``static`` members are recorded
              and returned so later denoising steps can pass them back.
     capture: return per joint layer the attention mass between members [B, N, M, M].
+    read_gates: per member None or its read gates t_m [J] >= 0, one per joint layer (the
+             silent start, ``moss_core.attention``): how much the ungated members' queries
+             read that member's keys.  None: the paper's joint attention.
     """
     depth = len(members[0].blocks)
     for i, m in enumerate(members):
         if len(m.blocks) != depth:
             raise ValueError(f"member {i} has depth {len(m.blocks)}, member 0 has {depth}: streams must mirror the expert")
+    joint_layers = sum(bool(b.joint) for b in members[0].blocks)
+    if read_gates is not None:
+        if len(read_gates) != len(members):
+            raise ValueError(f"read_gates has {len(read_gates)} entries for {len(members)} members")
+        for i, g in enumerate(read_gates):
+            if g is not None and tuple(g.shape) != (joint_layers,):
+                raise ValueError(f"member {i}: read gates of shape {list(g.shape)}, the mixture has {joint_layers} joint layers")
     cached = cache if cache is not None else [None] * len(members)
     record = cache is None
     new_cache: list[LayerKV | None] = [LayerKV() if (record and m.static) else None for m in members]
@@ -130,7 +141,8 @@ def run_mixture(
             if new_cache[i] is not None:
                 new_cache[i].k.append(qkv.k)
                 new_cache[i].v.append(qkv.v)
-        outs, mass = joint_attention(parts, mask, capture=capture)
+        gates = None if read_gates is None else [None if g is None else g[joint_index] for g in read_gates]
+        outs, mass = joint_attention(parts, mask, capture=capture, read_gates=gates)
         if mass is not None:
             attention.append(mass)
         xs = [x if o is None else b.finish(x, o, t.cond) for b, x, o, t in zip(blocks, xs, outs, tokens)]
