@@ -52,6 +52,8 @@ def make_config(
     shared_tau: bool = True,
     backbone_kwargs: dict[str, Any] | None = None,
     expert_overrides: dict[str, Any] | None = None,
+    silent_start: bool = False,
+    stream_width: int = 0,
 ) -> MossConfig:
     emb = resolve_embodiment(embodiment)
     specs = resolve_modalities(modalities)
@@ -77,6 +79,8 @@ def make_config(
         action_dim=emb.action.dim,
         state_dim=emb.state.dim,
         horizon=horizon,
+        silent_start=silent_start,
+        stream_width=stream_width,
     )
 
 
@@ -110,8 +114,15 @@ def build_policy(
     backbone_kwargs: dict[str, Any] | None = None,
     expert_overrides: dict[str, Any] | None = None,
     weights: str | Path | None = None,
+    silent_start: bool = False,
+    stream_width: int = 0,
 ) -> MossModel:
     """Build a MoSS model.
+
+    silent_start: (beyond the paper) every stream gets read gates closed at initialisation,
+             so the action output starts as the bare expert's exactly (moss_core.read_gate).
+    stream_width: (beyond the paper) the streams' residual width, 0 = the expert's; heads,
+             kv heads, head_dim, depth and block kinds stay the expert's.
 
     weights: a pretrained expert checkpoint in its reference layout (GR00T N1.5: Isaac-GR00T /
              LeRobot safetensors; pi0: LeRobot), file, shard index or folder.  The expert's
@@ -128,7 +139,7 @@ def build_policy(
         expert_overrides = config_overrides(loaded.config, expert_cls.configs[size])
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
-        backbone_kwargs, expert_overrides,
+        backbone_kwargs, expert_overrides, silent_start, stream_width,
     )
     model = build_from_config(config, loaded)
     model.weights_report = report

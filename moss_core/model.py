@@ -15,6 +15,15 @@ Variants (the paper's baselines and ablations):
     "base"          the bare expert, no physical input
 ``future_prediction=False`` keeps the streams but drops the noisy future window and L_phy.
 
+Options beyond the paper (both off by default, the paper-faithful model):
+    ``silent_start``  each stream owns a read gate per joint layer (moss_core.read_gate),
+                      initialised closed: at initialisation the action output is the bare
+                      expert's exactly, while the streams already see the expert.
+    ``stream_width``  the streams' residual width (and MLPs) narrowed to this width; heads,
+                      kv heads, head_dim, depth and block kinds stay the expert's, so joint
+                      attention is unchanged (Q/K/V project up to heads x head_dim, the output
+                      projection back down).  0 = the expert's width.
+
 Objective (paper §3.3): L = L_act + lambda_phy * L_phy,
     L_act = || v_psi - target(A_t, eps) ||^2,
     L_phy = sum_i || v_phi_i - target(m^i_{t+1:t+H}, eps_i) ||^2,
@@ -24,6 +33,7 @@ with one shared flow time tau by default (``shared_tau=False``: one tau per stre
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 from dataclasses import dataclass, field
 from typing import Any
@@ -35,6 +45,7 @@ from torch import Tensor, nn
 from moss_core.experts.base import ActionExpert, MemberTokens, Observation, PhysicalMember
 from moss_core.flow import flow_loss
 from moss_core.mixture import run_mixture
+from moss_core.read_gate import ReadGate
 from moss_core.specs import ModalitySpec
 
 VARIANTS = ("moss", "single_stream", "base")
@@ -59,10 +70,19 @@ class MossConfig:
     action_dim: int = 0  # the embodiment's action width (<= the expert's padded width)
     state_dim: int = 0
     horizon: int = 16  # H, from the expert config
+    silent_start: bool = False  # streams' read gates start closed (beyond the paper)
+    stream_width: int = 0  # residual width of each stream, 0 = the expert's (beyond the paper)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant '{self.variant}' not in {', '.join(VARIANTS)}")
+        if isinstance(self.stream_width, bool) or not isinstance(self.stream_width, int) or self.stream_width < 0:
+            raise ValueError(f"stream_width must be an int >= 0 (0 = the expert's width), got {self.stream_width!r}")
+        if self.variant == "single_stream":
+            for name, on in (("silent_start", self.silent_start), ("stream_width", self.stream_width)):
+                if on:
+                    raise ValueError(f"{name} shapes the decoupled streams; variant 'single_stream' has none "
+                                     f"(use variant 'moss', or {name} off)")
         if len(self.modalities) != len(self.modality_dims):
             raise ValueError("modalities and modality_dims differ in length")
         if self.variant == "base" and self.modalities:
@@ -90,16 +110,27 @@ class MossConfig:
 
 class PhysicalStream(nn.Module):
     """V_phi_i: the modality's encoder (past window -> tokens), a member mirroring the
-    action expert, and the modality's prediction head (tokens -> future velocity)."""
+    action expert, and the modality's prediction head (tokens -> future velocity).
 
-    def __init__(self, spec: ModalitySpec, dim: int, expert: ActionExpert, future_prediction: bool = True):
+    width:        the stream's residual width (0 = the expert's): encoder, member and head
+                  are built at it (``mirror_member``).
+    silent_start: adds ``gate`` (``ReadGate``, one per joint layer, closed at init): how much
+                  the expert's queries read this stream's keys."""
+
+    def __init__(self, spec: ModalitySpec, dim: int, expert: ActionExpert, future_prediction: bool = True,
+                 width: int = 0, silent_start: bool = False):
         super().__init__()
         self.name, self.dim = spec.name, dim
         self.future_prediction = future_prediction
-        H, D = expert.config.horizon, expert.width
-        self.encoder = spec.make_encoder(D, H, dim)
-        self.member: PhysicalMember = expert.mirror(dim)
+        H, D = expert.config.horizon, width or expert.width
+        self.encoder = spec.make_encoder(D, H, dim)  # built first: the paper path's seeded init order
+        self.member: PhysicalMember = mirror_member(expert, dim, width)
         self.head = spec.make_head(D, H, dim) if future_prediction else None
+        self.gate = ReadGate(sum(bool(b.joint) for b in self.member.blocks)) if silent_start else None
+
+    def read_gate(self) -> Tensor | None:
+        """t [J] >= 0 per joint layer (None without silent_start)."""
+        return None if self.gate is None else self.gate()
 
     def embed(self, ctx: Any, past: Tensor, past_is_pad: Tensor | None, present: Tensor | None,
               noisy_future: Tensor | None, tau: Tensor) -> MemberTokens:
@@ -116,6 +147,21 @@ class PhysicalStream(nn.Module):
     def predict(self, hidden: Tensor, tokens: MemberTokens) -> Tensor:
         """final hidden of this member -> future velocity [B, H, d]"""
         return self.head(self.member.readout(hidden, tokens))
+
+
+def mirror_member(expert: ActionExpert, dim: int, width: int = 0) -> PhysicalMember:
+    """``expert.mirror(dim)``, at residual width ``width`` when it is given (> 0) and differs
+    from the expert's.  An expert whose ``mirror`` takes no ``width`` cannot narrow its
+    streams: that is an error naming it."""
+    if not width or width == expert.width:
+        return expert.mirror(dim)
+    if "width" not in inspect.signature(expert.mirror).parameters:
+        raise ValueError(f"expert '{expert.name}' cannot build streams of width {width}: its mirror(dim) takes no "
+                         f"width; use stream_width 0 (its width {expert.width})")
+    member = expert.mirror(dim, width=width)
+    if member.width != width:
+        raise ValueError(f"expert '{expert.name}' built a stream of width {member.width} when asked for {width}")
+    return member
 
 
 class SingleStreamTokens(nn.Module):
@@ -177,7 +223,8 @@ class MossModel(nn.Module):
         self.single: SingleStreamTokens | None = None
         if config.variant == "moss":
             for m in config.modalities:
-                self.streams[m] = PhysicalStream(specs[m], dims[m], expert, config.future_prediction)
+                self.streams[m] = PhysicalStream(specs[m], dims[m], expert, config.future_prediction,
+                                                 config.stream_width, config.silent_start)
         elif config.variant == "single_stream" and config.modalities:
             self.single = SingleStreamTokens({m: specs[m] for m in config.modalities}, dims, expert)
         ecfg = expert.config
@@ -250,7 +297,10 @@ class MossModel(nn.Module):
             past, past_pad, present = self._physical_inputs(batch, m)
             tokens.append(stream.embed(ctx, past, past_pad, present, noisy_futures.get(m), stream_tau[m]))
         all_members = members + [s.member for s in self.streams.values()]
-        result = run_mixture(all_members, tokens, cache=cache, capture=capture)
+        read_gates = None
+        if self.config.silent_start and self.streams:  # the expert's own members stay ungated
+            read_gates = [None] * len(members) + [s.read_gate() for s in self.streams.values()]
+        result = run_mixture(all_members, tokens, cache=cache, capture=capture, read_gates=read_gates)
         v_act = members[ai].readout(result.hidden[ai], tokens[ai])
         v_phy = {}
         if self.config.future_prediction:

@@ -29,6 +29,8 @@ def build(
     backbone: str = typer.Option("lowdim", "--backbone", help="registered backbone producing h_t"),
     variant: str = typer.Option("moss", "--variant", help="moss | single_stream | base"),
     no_future_prediction: bool = typer.Option(False, "--no-future-prediction"),
+    stream_width: int = typer.Option(0, "--stream-width", help="residual width of each stream (0 = the expert's)"),
+    silent_start: bool = typer.Option(False, "--silent-start", help="streams' read gates start closed"),
     weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
     out: Optional[Path] = typer.Option(None, "--out", help="write config.json + model.safetensors here"),
     context_tokens: int = typer.Option(256, "--context-tokens", help="h_t length assumed for FLOPs (cached backbone)"),
@@ -40,11 +42,13 @@ def build(
     from moss_core.report import model_table
 
     with handled():
-        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction)
+        config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
+                             silent_start=silent_start, stream_width=stream_width)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
                 model = build_policy(embodiment, modalities, expert, size, backbone, variant,
-                                     not no_future_prediction, weights=weights)
+                                     not no_future_prediction, weights=weights, silent_start=silent_start,
+                                     stream_width=stream_width)
             elif out is not None:
                 model = build_from_config(config)
             else:  # nothing needs real memory: count on the meta device

@@ -214,9 +214,14 @@ class ActionExpert(nn.Module):
         """The bare expert's members in mixture order (prefix members first)."""
         raise NotImplementedError
 
-    def mirror(self, dim: int) -> PhysicalMember:
+    def mirror(self, dim: int, width: int | None = None) -> PhysicalMember:
         """A freshly initialised member with the action member's architecture (same depth,
-        heads, head_dim, block kinds) for a physical signal of ``dim`` channels."""
+        heads, head_dim, block kinds) for a physical signal of ``dim`` channels.
+
+        width: the stream's residual width D (None: the action member's), for lean streams
+        (``MossConfig.stream_width``): Q/K/V project from it up to heads x head_dim and the
+        output projection back down; norms and MLPs narrow with it.  An expert that cannot
+        narrow may keep the one-argument ``mirror(dim)``: moss then refuses stream_width."""
         raise NotImplementedError
 
     def sample_time(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> Tensor:

@@ -105,6 +105,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
         expert_overrides=dict(recipe.expert_overrides) or None,
+        silent_start=recipe.silent_start, stream_width=recipe.stream_width,
     )
     if recipe.init_from:
         load_init(model, recipe.init_from)

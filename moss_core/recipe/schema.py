@@ -68,6 +68,8 @@ class Recipe:
     variant: str = "moss"
     future_prediction: bool = True
     shared_tau: bool = True
+    silent_start: bool = False  # beyond the paper: streams' read gates start closed
+    stream_width: int = 0  # beyond the paper: residual width of each stream, 0 = the expert's
     one_stage: bool = False
     stage1: StageConfig = field(default_factory=StageConfig)
     stage2: StageConfig = field(default_factory=StageConfig)
@@ -126,6 +128,11 @@ class Recipe:
             st = getattr(self, s)
             if st.steps < 0 or st.warmup < 0 or st.lr <= 0:
                 raise RecipeError(f"{s}: steps and warmup must be >= 0 and lr > 0, got {st}")
+        if self.stream_width < 0:
+            raise RecipeError(f"stream_width must be >= 0 (0 = the expert's width), got {self.stream_width}")
+        if self.variant == "single_stream" and (self.silent_start or self.stream_width):
+            raise RecipeError("silent_start and stream_width shape the decoupled streams; variant 'single_stream' "
+                              "has none (use variant \"moss\" or leave them off)")
         if not 0.0 <= self.modality_dropout < 1.0:
             raise RecipeError(f"modality_dropout must be in [0, 1), got {self.modality_dropout}")
         if self.variant == "base" and self.modalities:

@@ -211,10 +211,11 @@ class SelfAttentionTransformer(nn.Module):
 
 
 class _DiTBlock(MixtureBlock):
+    """Residual width ``dim``; the attention projects it up to heads x head_dim and back (equal
+    in GR00T's DiT, narrower in a lean MoSS stream)."""
+
     def __init__(self, dim: int, heads: int, head_dim: int, kv_dim: int | None, dropout: float):
         super().__init__()
-        if heads * head_dim != dim:
-            raise ValueError(f"DiT block: heads {heads} x head_dim {head_dim} != width {dim}")
         self.norm1 = AdaLayerNorm(dim)
         self.attn1 = Attention(dim, heads, head_dim, kv_dim=kv_dim, dropout=dropout)
         self.final_dropout = nn.Dropout(dropout)
@@ -275,6 +276,10 @@ class DiT(nn.Module):
     output(): norm_out LN (no affine, eps 1e-6) * (1 + scale) + shift with (shift, scale) =
     proj_out_1(silu(temb)) -- note the opposite order to AdaLayerNorm -- then proj_out_2
     (absent when output_dim is None: a mirrored stream's head maps D -> d itself).
+
+    width: the residual width D (None: heads * head_dim, GR00T's DiT).  A narrower width keeps
+    the attention at heads x head_dim (what joint attention needs) and narrows the residual
+    stream, AdaLN, time embedding and MLPs; cross-attention keys keep cross_dim.
     """
 
     def __init__(
@@ -285,9 +290,10 @@ class DiT(nn.Module):
         cross_dim: int,
         output_dim: int | None,
         dropout: float = 0.0,
+        width: int | None = None,
     ):
         super().__init__()
-        dim = heads * head_dim
+        dim = heads * head_dim if width is None else width
         self.inner_dim = dim
         self.timestep_encoder = TimestepEncoder(dim)
         self.transformer_blocks = nn.ModuleList(

@@ -202,17 +202,23 @@ class GR00TActionMember(ActionMember):
 class GR00TPhysicalMember(PhysicalMember):
     """A physical stream V_phi mirroring the DiT: same depth, heads, head_dim and block kinds,
     its own timestep encoder, AdaLN blocks, cross-attention to the same vl_embs (own
-    weights) and joint self-attention blocks; randomly initialised.  The token bookkeeping is
+    weights) and joint self-attention blocks; randomly initialised.  ``width`` (default the
+    DiT's) narrows its residual width and MLPs; the attention keeps heads x head_dim and the
+    cross-attention keys keep h_t's width cond_dim.  The token bookkeeping is
     ``PhysicalMember.embed``; this class embeds the future and conditions the blocks."""
 
     #: tau at which a sample is clean (GR00T: 1), the AdaLN time of a past-only pass
     flow_clean_time = CLEAN_AT_ONE.clean_time
 
-    def __init__(self, config: GR00TConfig, dim: int):
+    def __init__(self, config: GR00TConfig, dim: int, width: int | None = None):
         super().__init__()
-        self.config, self.dim, self.horizon, self.width = config, dim, config.horizon, config.width
-        D = config.width
-        self.model = DiT(config.num_heads, config.head_dim, config.num_layers, config.cond_dim, None, config.dropout)
+        D = config.width if width is None else width
+        if D < 2 or D % 2:
+            raise ValueError(f"gr00t_n15: stream width {D} must be an even number >= 2 (its sin-cos time "
+                             f"embedding splits it in halves)")
+        self.config, self.dim, self.horizon, self.width = config, dim, config.horizon, D
+        self.model = DiT(config.num_heads, config.head_dim, config.num_layers, config.cond_dim, None, config.dropout,
+                         width=D)
         self.future_encoder = FutureEncoder(dim, D)
         self.position_embedding = nn.Embedding(config.horizon, D)
         nn.init.normal_(self.position_embedding.weight, std=0.02)
@@ -366,8 +372,9 @@ class GR00T_N15(ActionExpert):
         """Write the released layout (``conversion.save_action_head``) -> the written paths."""
         return conversion.save_action_head(self.state_dict(), self.config, folder, max_shard_bytes, prefix)
 
-    def mirror(self, dim: int) -> GR00TPhysicalMember:
-        return GR00TPhysicalMember(self.config, dim)
+    def mirror(self, dim: int, width: int | None = None) -> GR00TPhysicalMember:
+        """A stream for ``dim`` channels; ``width`` narrows its residual width (lean stream)."""
+        return GR00TPhysicalMember(self.config, dim, width)
 
     def sample_time(self, batch_size: int, generator: torch.Generator | None = None, device=None) -> Tensor:
         """tau = (s_noise - s) / s_noise with s ~ Beta(alpha, beta) (1.5, 1): [B], clean at 1."""

@@ -37,6 +37,7 @@ flags 0, so they join the action block.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -157,6 +158,15 @@ class PI0Action(ActionMember):
         return self.action_out_proj(self.norm(x)[:, -self.cfg.horizon :])
 
 
+def stream_gemma(expert: GemmaConfig, width: int) -> GemmaConfig:
+    """The action expert's Gemma config at residual width ``width``: the MLP keeps its ratio
+    (mlp_dim * width / D), attention keeps N x H and K x H (Q/K/V project up to them, o_proj back)."""
+    if isinstance(width, bool) or not isinstance(width, int) or width < 2 or width % 2:
+        raise ValueError(f"pi0: stream width {width!r} must be an even number >= 2 (its sin-cos time embedding "
+                         f"splits it in halves)")
+    return dataclasses.replace(expert, width=width, mlp_dim=max(1, round(expert.mlp_dim * width / expert.width)))
+
+
 class PI0Stream(PhysicalMember):
     """A MoSS physical stream mirroring pi0's action expert (same Gemma config, own weights).
 
@@ -249,9 +259,12 @@ class PI0(ActionExpert):
         parameters = dict(self.named_parameters())
         return conversion.save_pi0(parameters, self.config, folder, layout=layout, max_shard_bytes=max_shard_bytes)
 
-    def mirror(self, dim: int) -> PI0Stream:
+    def mirror(self, dim: int, width: int | None = None) -> PI0Stream:
+        """A stream for ``dim`` channels with the action expert's Gemma config; ``width`` narrows
+        its residual width and, in proportion, its MLP (heads, kv heads, head_dim, depth kept)."""
         cfg = self.config
-        return PI0Stream(cfg.expert, dim, cfg.horizon, cfg.min_period, cfg.max_period).to(
+        gemma = cfg.expert if width is None else stream_gemma(cfg.expert, width)
+        return PI0Stream(gemma, dim, cfg.horizon, cfg.min_period, cfg.max_period).to(
             device=self.action.action_in_proj.weight.device, dtype=self.action.action_in_proj.weight.dtype
         )
 
