@@ -55,6 +55,10 @@ def model_table(model: MossModel, context_tokens: int = 256, weights_report=None
 
     title = (f"MoSS: {cfg.expert} ({cfg.size}) on {cfg.embodiment}, variant {cfg.variant}, "
              f"H={cfg.horizon}, {model.expert.config.num_inference_steps} denoising steps")
+    if model.streams and cfg.stream_width:
+        title += f", streams at width {cfg.stream_width} (expert {model.expert.width})"
+    if model.streams and cfg.silent_start:
+        title += ", silent start (read gates closed)"
     t = Table(title=title, title_justify="left")
     for col in ("part", "tokens", "params", "stage 1", "stage 2", "source", "FLOPs/chunk"):
         t.add_column(col, justify="right" if col in ("tokens", "params", "FLOPs/chunk") else "left")

@@ -161,3 +161,30 @@ def test_full_size_builds_for_both_experts(expert):
     r = run_moss("build", "--embodiment", "franka", "--modalities", "tactile,torque", "--size", "full", "--expert", expert)
     assert r.returncode == 0, r.stderr
     assert "stream: tactile (d=30)" in r.stdout and "total" in r.stdout
+
+
+def _stream_row(stdout: str, modality: str) -> tuple[int, float]:
+    """(params, FLOPs/chunk) of a stream's row in the `moss build` table."""
+    row = next(line for line in stdout.splitlines() if f"stream: {modality} " in line)
+    cells = [c.strip() for c in row.split("│") if c.strip()]
+    value, unit = cells[-1].split()
+    return int(cells[2].replace(",", "")), float(value) * {"K": 1e3, "M": 1e6, "G": 1e9, "T": 1e12}[unit]
+
+
+def test_build_stream_width_narrows_each_stream_and_saves_the_options(tmp_path):
+    base = ["build", "--embodiment", "franka", "--modalities", "tactile,torque"]
+    wide = run_moss(*base)
+    lean = run_moss(*base, "--stream-width", "32", "--silent-start", "--out", str(tmp_path / "m"))
+    assert wide.returncode == 0 and lean.returncode == 0, wide.stderr + lean.stderr
+    assert "streams at width 32" in lean.stdout and "silent start" in lean.stdout
+    for m in ("tactile", "torque"):
+        (p_wide, f_wide), (p_lean, f_lean) = _stream_row(wide.stdout, m), _stream_row(lean.stdout, m)
+        assert p_lean < p_wide and f_lean < f_wide
+    from moss_core.model import MossModel
+
+    model = MossModel.from_pretrained(tmp_path / "m")
+    assert model.config.stream_width == 32 and model.config.silent_start
+    assert all(s.member.width == 32 and s.gate is not None for s in model.streams.values())
+    bad = run_moss(*base, "--stream-width", "31")
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    assert "stream width 31" in bad.stderr

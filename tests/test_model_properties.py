@@ -5,6 +5,11 @@
 - a stream masked as absent gives the same action output as the model built without it;
 - with the expert frozen only the streams receive gradients;
 - state-dict keys separate expert., streams.<m>. and backbone.; save/load is exact.
+
+The first four hold with the options beyond the paper too (``silent_start`` with its gates
+partly open, lean streams via ``stream_width``); the documented tiny expert's ``mirror(dim)``
+cannot narrow, so it runs them without ``stream_width`` (tests/test_stream_options.py checks
+that refusal).
 """
 
 import pytest
@@ -14,6 +19,12 @@ from moss_core.builder import build_policy, example_batch
 from moss_core.model import MossModel
 
 EXPERTS = ["tiny", "gr00t_n15", "pi0"]
+OPTIONS = {"paper": {}, "silent_start": {"silent_start": True}, "stream_width": {"stream_width": 16}}
+WITH_OPTIONS = pytest.mark.parametrize(
+    "expert_name,options",
+    [pytest.param(e, OPTIONS[o], id=f"{e}-{o}") for e in EXPERTS for o in OPTIONS if (e, o) != ("tiny", "stream_width")],
+    indirect=["expert_name"],
+)
 
 
 @pytest.fixture(params=EXPERTS)
@@ -36,8 +47,18 @@ def noisy_inputs(model: MossModel, batch, seed=1):
     return x, tau, futs
 
 
-def test_zero_streams_equals_bare_expert(expert_name):
-    model = build(expert_name, modalities=())
+def half_open(model: MossModel) -> MossModel:
+    """silent_start: open every read gate half way, so the streams reach the action output."""
+    with torch.no_grad():
+        for s in model.streams.values():
+            if s.gate is not None:
+                s.gate.alpha.fill_(0.5)
+    return model
+
+
+@WITH_OPTIONS
+def test_zero_streams_equals_bare_expert(expert_name, options):
+    model = build(expert_name, modalities=(), **options)
     assert model.config.variant == "base" and len(model.streams) == 0
     batch = example_batch(model, 3, generator=torch.Generator().manual_seed(0))
     x, tau, _ = noisy_inputs(model, batch)
@@ -49,9 +70,10 @@ def test_zero_streams_equals_bare_expert(expert_name):
     assert torch.equal(v, bare)
 
 
-def test_masked_stream_equals_its_absence(expert_name):
-    both = build(expert_name, ("tactile", "torque"))
-    only = build(expert_name, ("tactile",), seed=1)
+@WITH_OPTIONS
+def test_masked_stream_equals_its_absence(expert_name, options):
+    both = half_open(build(expert_name, ("tactile", "torque"), **options))
+    only = build(expert_name, ("tactile",), seed=1, **options)
     state = {k: v for k, v in both.state_dict().items() if not k.startswith("streams.torque.")}
     only.load_state_dict(state, strict=True)  # same shared weights
     batch = example_batch(both, 3, generator=torch.Generator().manual_seed(0))
@@ -71,8 +93,9 @@ def test_masked_stream_equals_its_absence(expert_name):
     assert (vc - va).abs().max() > 1e-6
 
 
-def test_frozen_expert_only_streams_get_gradients(expert_name):
-    model = build(expert_name).train()
+@WITH_OPTIONS
+def test_frozen_expert_only_streams_get_gradients(expert_name, options):
+    model = build(expert_name, **options).train()
     for p in list(model.expert_parameters()) + list(model.backbone_parameters()):
         p.requires_grad_(False)
     batch = example_batch(model, 4, generator=torch.Generator().manual_seed(0))
@@ -85,8 +108,9 @@ def test_frozen_expert_only_streams_get_gradients(expert_name):
     assert sum(float(g.abs().sum()) for g in stream_grads) > 0
 
 
-def test_state_dict_keys_separate_parts_and_round_trip(expert_name, tmp_path):
-    model = build(expert_name)
+@WITH_OPTIONS
+def test_state_dict_keys_separate_parts_and_round_trip(expert_name, options, tmp_path):
+    model = half_open(build(expert_name, **options))
     prefixes = {k.split(".")[0] for k in model.state_dict()}
     assert prefixes == {"expert", "streams", "backbone"}
     assert {k.split(".")[1] for k in model.state_dict() if k.startswith("streams.")} == {"tactile", "torque"}

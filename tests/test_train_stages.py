@@ -28,17 +28,19 @@ def weights(run, name):
     return load_file(str(run / "checkpoints" / name / "model.safetensors"))
 
 
+@pytest.mark.parametrize("options", [[], ["silent_start=true"], ["stream_width=32"]], ids=["paper", "silent", "lean"])
 @pytest.mark.parametrize("recipe", ["sim_pi0_small", "sim_gr00t_small"])
-def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path, recipe):
-    init = prepare(load_recipe(recipe, TINY), data).model.state_dict()
-    run = train(recipe, data, tmp_path / "run", TINY + ["stage1.steps=3", "stage2.steps=2"])
+def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path, recipe, options):
+    init = prepare(load_recipe(recipe, TINY + options), data).model.state_dict()
+    run = train(recipe, data, tmp_path / "run", TINY + options + ["stage1.steps=3", "stage2.steps=2"])
     s1, s2 = weights(run, "step-000003"), weights(run, "step-000005")
     expert = [k for k in init if k.startswith("expert.")]
     streams = [k for k in init if k.startswith("streams.")]
     assert expert and streams
     assert all(torch.equal(s1[k], init[k]) for k in expert)  # bit-identical after stage 1
     assert all(torch.equal(s1[k], init[k]) for k in init if k.startswith("backbone."))  # freeze_backbone
-    unchanged = [k for k in streams if torch.equal(s1[k], init[k])]
+    # a closed read gate opens only where the loss asks for it (tests/test_stream_options.py)
+    unchanged = [k for k in streams if torch.equal(s1[k], init[k]) and not k.endswith(".gate.alpha")]
     assert not unchanged, f"stream tensors that stage 1 did not train: {unchanged}"
     assert any(not torch.equal(s2[k], s1[k]) for k in expert)  # stage 2 fine-tunes the expert
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
