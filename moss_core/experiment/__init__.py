@@ -1,1 +1,0 @@
-"""Experiment statistics (stats) and report tables/plots (report) for evaluation results."""
