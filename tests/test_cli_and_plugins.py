@@ -237,9 +237,9 @@ def test_build_stream_width_narrows_each_stream_and_saves_the_options(tmp_path):
     for m in ("tactile", "torque"):
         (p_wide, f_wide), (p_lean, f_lean) = _stream_row(wide.stdout, m), _stream_row(lean.stdout, m)
         assert p_lean < p_wide and f_lean < f_wide
-    from moss_core.model import MossModel
+    from moss_core.model_files import load_model
 
-    model = MossModel.from_pretrained(tmp_path / "m")
+    model = load_model(tmp_path / "m")
     assert model.config.stream_width == 32 and model.config.silent_start
     assert all(s.member.width == 32 and s.gate is not None for s in model.streams.values())
     bad = run_moss(*base, "--stream-width", "31")

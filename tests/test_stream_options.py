@@ -15,6 +15,7 @@ import torch
 
 from moss_core.builder import build_policy, example_batch
 from moss_core.model import MossConfig, MossModel
+from moss_core.model_files import load_model, save_model
 from moss_core.read_gate import open_relu
 
 EXPERTS = ["gr00t_n15", "pi0"]
@@ -208,8 +209,8 @@ def test_options_round_trip_through_save_and_load(expert, kw, tmp_path):
     model = build(expert, **kw)
     if model.config.silent_start:
         open_gates(model, 0.3)  # a trained, partly open gate must survive the round trip
-    model.save_pretrained(tmp_path)
-    again = MossModel.from_pretrained(tmp_path).eval()
+    save_model(model, tmp_path)
+    again = load_model(tmp_path).eval()
     assert again.config == model.config
     a, b = model.state_dict(), again.state_dict()
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
