@@ -53,6 +53,8 @@ def make_config(
     backbone_kwargs: dict[str, Any] | None = None,
     expert_overrides: dict[str, Any] | None = None,
     fused_streams: bool = False,
+    silent_start: bool = False,
+    stream_width: int = 0,
 ) -> MossConfig:
     emb = resolve_embodiment(embodiment)
     specs = resolve_modalities(modalities)
@@ -79,6 +81,8 @@ def make_config(
         state_dim=emb.state.dim,
         horizon=horizon,
         fused_streams=bool(fused_streams),
+        silent_start=silent_start,
+        stream_width=stream_width,
     )
 
 
@@ -113,8 +117,15 @@ def build_policy(
     expert_overrides: dict[str, Any] | None = None,
     weights: str | Path | None = None,
     fused_streams: bool = False,
+    silent_start: bool = False,
+    stream_width: int = 0,
 ) -> MossModel:
     """Build a MoSS model.
+
+    silent_start: (beyond the paper) every stream gets read gates closed at initialisation,
+             so the action output starts as the bare expert's exactly (moss_core.read_gate).
+    stream_width: (beyond the paper) the streams' residual width, 0 = the expert's; heads,
+             kv heads, head_dim, depth and block kinds stay the expert's.
 
     weights: a pretrained expert checkpoint in its reference layout (GR00T N1.5: Isaac-GR00T /
              LeRobot safetensors; pi0: LeRobot), file, shard index or folder.  The expert's
@@ -141,7 +152,7 @@ def build_policy(
                   "layout": released_layout(report)}
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
-        backbone_kwargs, expert_overrides, fused_streams,
+        backbone_kwargs, expert_overrides, fused_streams, silent_start, stream_width,
     )
     model = build_from_config(config, loaded)
     model.weights_report = report

@@ -78,6 +78,7 @@ def run_mixture(
     cache: list[LayerKV | None] | None = None,
     capture: bool = False,
     fuse: Sequence[int] = (),
+    read_gates: Sequence[Tensor | None] | None = None,
 ) -> MixtureResult:
     """Run all members through all layers.
 
@@ -91,11 +92,21 @@ def run_mixture(
     fuse:    indices of members (MoSS: the physical streams) that may run as one batched
              computation with the others of equal shapes (moss_core.fused); the result is
              the per-member one up to float rounding.  Ignored under torch.compile.
+    read_gates: per member None or its read gates t_m [J] >= 0, one per joint layer (the
+             silent start, ``moss_core.attention``): how much the ungated members' queries
+             read that member's keys.  None: the paper's joint attention.
     """
     depth = len(members[0].blocks)
     for i, m in enumerate(members):
         if len(m.blocks) != depth:
             raise ValueError(f"member {i} has depth {len(m.blocks)}, member 0 has {depth}: streams must mirror the expert")
+    joint_layers = sum(bool(b.joint) for b in members[0].blocks)
+    if read_gates is not None:
+        if len(read_gates) != len(members):
+            raise ValueError(f"read_gates has {len(read_gates)} entries for {len(members)} members")
+        for i, g in enumerate(read_gates):
+            if g is not None and tuple(g.shape) != (joint_layers,):
+                raise ValueError(f"member {i}: read gates of shape {list(g.shape)}, the mixture has {joint_layers} joint layers")
     cached = cache if cache is not None else [None] * len(members)
     record = cache is None
     new_cache: list[LayerKV | None] = [LayerKV() if (record and m.static) else None for m in members]
@@ -147,7 +158,8 @@ def run_mixture(
             if new_cache[i] is not None:
                 new_cache[i].k.append(qkv.k)
                 new_cache[i].v.append(qkv.v)
-        outs, mass = joint_attention(parts, mask, capture=capture)
+        gates = None if read_gates is None else [None if g is None else g[joint_index] for g in read_gates]
+        outs, mass = joint_attention(parts, mask, capture=capture, read_gates=gates)
         if mass is not None:
             attention.append(mass)
         xs = [x if (o is None or i in grouped) else b.finish(x, o, t.cond)

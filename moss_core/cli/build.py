@@ -29,6 +29,8 @@ def build(
     backbone: str = typer.Option("lowdim", "--backbone", help="registered backbone producing h_t"),
     variant: str = typer.Option("moss", "--variant", help="moss | single_stream | base"),
     no_future_prediction: bool = typer.Option(False, "--no-future-prediction"),
+    stream_width: int = typer.Option(0, "--stream-width", help="residual width of each stream (0 = the expert's)"),
+    silent_start: bool = typer.Option(False, "--silent-start", help="streams' read gates start closed"),
     weights: Optional[Path] = typer.Option(None, "--weights", help="pretrained expert checkpoint: file, shard index or folder"),
     expert_override: Optional[List[str]] = typer.Option(
         None, "--expert-override", help="expert config field KEY=VALUE (TOML value), e.g. mask_vl_padding=false; repeatable"),
@@ -52,12 +54,13 @@ def build(
         overrides = dict(parse_override(o) for o in expert_override or []) or None
         config = make_config(embodiment, modalities, expert, size, backbone, variant, not no_future_prediction,
                              expert_overrides=None if weights is not None else overrides,
-                             fused_streams=fused_streams)
+                             fused_streams=fused_streams, silent_start=silent_start, stream_width=stream_width)
         with console.status(f"building {config.expert} ({config.size}) with {len(config.modalities)} stream(s)..."):
             if weights is not None:
                 model = build_policy(embodiment, modalities, expert, size, backbone, variant,
                                      not no_future_prediction, expert_overrides=overrides, weights=weights,
-                                     fused_streams=fused_streams)
+                                     fused_streams=fused_streams, silent_start=silent_start,
+                                     stream_width=stream_width)
             elif out is not None:
                 model = build_from_config(config)
             else:  # nothing needs real memory: count on the meta device
