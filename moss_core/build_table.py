@@ -70,11 +70,11 @@ def count_flops(model: MossModel, context_tokens: int = 256) -> FlopCount:
     batch = example_batch(twin, 1, context_tokens)
     calls: list[tuple[list[tuple[int, int]], int, int, int]] = []  # per call: [(T_q, S_k)], B, N, H
 
-    def recording(members, mask=None, capture=False):
+    def recording(members, mask=None, capture=False, **kwargs):
         ref = next(m for m in members if m.q is not None)
         B, _, N, H = ref.q.shape
         calls.append(([(0 if m.q is None else m.q.shape[1], m.k.shape[1]) for m in members], B, N, H))
-        return joint_attention(members, mask, capture)
+        return joint_attention(members, mask, capture, **kwargs)
 
     root = _Root(twin)
     counter = FlopCounterMode(display=False)

@@ -180,3 +180,13 @@ def test_flop_split_is_the_same_on_real_and_meta_tensors_and_adds_up(expert):
     assert bare_count.streams == {}
     assert on_real.bare + sum(on_real.streams.values()) == on_real.total
     assert on_real.bare == bare_count.total  # the streams' shares are exactly what they add
+
+
+@pytest.mark.parametrize("options", [{"silent_start": True}, {"stream_width": 16}], ids=["silent", "lean"])
+def test_flop_split_adds_up_with_the_stream_options(options):
+    """The counter sees the gated joint attention (silent start) and narrow streams: shares still add up."""
+    from moss_core.build_table import count_flops
+
+    count = count_flops(build("gr00t_n15", ("tactile", "torque"), **options))
+    assert all(f > 0 for f in count.streams.values())
+    assert count.bare + sum(count.streams.values()) == count.total
