@@ -11,7 +11,7 @@ import pytest
 from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.evaluate import episode_record, run_episode, summarize
 from moss_plugins.sim.execution import ChunkExecutor
-from moss_plugins.sim.experts import make_expert, run_expert
+from moss_plugins.sim.demonstrators import make_expert, run_expert
 from moss_plugins.sim.tasks import FAILURES, TASKS, failure_kind
 
 
