@@ -1,6 +1,6 @@
 """The `moss` command: the core commands, then every registered command plugin.
 
-The core owns ``build``, ``list``, ``train`` and ``features`` (they need no simulator).  Every other
+The core owns ``build``, ``list``, ``train``, ``export`` and ``features`` (they need no simulator).  Every other
 command family comes from the ``moss.commands`` entry-point group of the registry: each
 entry is a ``register(app: typer.Typer)`` callable (moss's own ``collect``/``eval`` and
 ``experiment`` register this way from ``moss_plugins.sim``).  A command plugin that fails to
@@ -16,6 +16,7 @@ import sys
 import typer
 
 from moss_core.cli import build as _build
+from moss_core.cli import export as _export
 from moss_core.cli import features as _features
 from moss_core.cli import train as _train
 from moss_core.cli.errors import fail
@@ -29,7 +30,7 @@ app = typer.Typer(
     add_completion=False,
 )
 
-CORE_COMMANDS = (_build.register, _train.register, _features.register)
+CORE_COMMANDS = (_build.register, _train.register, _export.register, _features.register)
 
 
 def register_commands(app: typer.Typer) -> None:

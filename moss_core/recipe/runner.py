@@ -73,7 +73,6 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     from moss_core.registry import REGISTRY
 
     root = Path(data)
-    emb = resolve_embodiment(recipe.embodiment)
     modalities = [] if recipe.variant == "base" else list(recipe.modalities)
     for m in modalities:
         REGISTRY.get("modalities", m)  # unknown modality: registry error with the known ones
@@ -81,7 +80,10 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     info_path = root / "meta/info.json"
     if not info_path.exists():
         raise DatasetError(f"{root} is not a LeRobot dataset: meta/info.json is missing")
-    features = json.loads(info_path.read_text())["features"]  # keys and shapes checked before loading
+    info = json.loads(info_path.read_text())
+    features = info["features"]  # keys and shapes checked before loading
+    recipe.embodiment = embodiment_for_data(recipe.embodiment, info.get("robot_type"), root)
+    emb = resolve_embodiment(recipe.embodiment)
     need = ["observation.state", "action"] + [f"observation.{m}" for m in modalities]
     check_keys(features, need, root)
     check_shapes(features, emb, modalities)
@@ -92,7 +94,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         embodiment=recipe.embodiment, modalities=modalities, expert=recipe.expert, size=recipe.size,
         backbone=recipe.backbone, variant=recipe.variant, future_prediction=recipe.future_prediction,
         shared_tau=recipe.shared_tau, backbone_kwargs=backbone_kwargs,
-        expert_overrides=dict(recipe.expert_overrides) or None,
+        expert_overrides=dict(recipe.expert_overrides) or None, weights=recipe.weights or None,
     )
     inputs = model.backbone.inputs()
     check_keys(features, [i.key for i in inputs if i.required], root)
@@ -112,6 +114,29 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),
                               images=images, vectors=vectors)
     return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys)
+
+
+def embodiment_for_data(embodiment: str, robot_type: str | None, root: Path) -> str:
+    """The recipe's embodiment, or with ``embodiment=""`` the dataset's ``robot_type`` when an
+    embodiment is registered under that name.  An explicit one wins; a warning names both when
+    they differ."""
+    import warnings
+
+    from moss_core.registry import REGISTRY
+
+    if embodiment:
+        if robot_type and robot_type != embodiment:
+            warnings.warn(f"embodiment '{embodiment}' (recipe) differs from the dataset's robot_type '{robot_type}' "
+                          f"({root}); using '{embodiment}'", stacklevel=3)
+        return embodiment
+    known = REGISTRY.names("embodiments")
+    if not robot_type:
+        raise RecipeError(f"embodiment is unset and dataset {root} names no robot_type; set embodiment= to one of "
+                          f"{', '.join(known)} or a TOML path")
+    if robot_type not in known:
+        raise RecipeError(f"embodiment is unset and dataset {root} has robot_type '{robot_type}', which is no registered "
+                          f"embodiment; set embodiment= to one of {', '.join(known)} or a TOML path")
+    return robot_type
 
 
 def load_init(model: torch.nn.Module, path: str | Path) -> list[str]:
@@ -177,6 +202,7 @@ def _run_config(prep: Prepared, step: int, stage: str) -> dict[str, Any]:
                  "num_episodes": len(prep.dataset.episodes), "fps": prep.dataset.fps,
                  "robot_type": prep.dataset.robot_type},
         "train": {"step": step, "stage": stage},
+        "weights": getattr(prep.model, "weights_source", None),  # {"path", "sha256"} of a released checkpoint
     }
 
 
