@@ -29,12 +29,11 @@ def export_expert(run_or_model: str | os.PathLike, out: str | os.PathLike, max_s
     -> ``out``.  Raises CheckpointError when the folder holds no moss checkpoint or its
     expert has no released layout."""
     from moss_core.builder import build_from_config
-    from moss_core.model import MossConfig
-    from moss_core.recipe.checkpoint import read_checkpoint
+    from moss_core.model_files import read_model_files
     from moss_core.registry import REGISTRY
 
-    state, config, ck = read_checkpoint(run_or_model)
-    model_cfg = MossConfig.from_dict(config.get("model", config))
+    files = read_model_files(run_or_model)  # the one reader of the moss model format
+    state, config, ck, model_cfg = files.state, files.config, files.folder, files.model_config
     expert_cls = REGISTRY.get("experts", model_cfg.expert)
     if not hasattr(expert_cls, "save_checkpoint"):
         raise CheckpointError(f"expert '{model_cfg.expert}' has no released layout to export to (no save_checkpoint)")
