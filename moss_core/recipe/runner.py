@@ -34,7 +34,7 @@ from moss_core.data.normalize import Normalizer
 from moss_core.data.order import batch_indices, dropout_mask
 from moss_core.data.validate import check_keys, check_shapes, check_finite
 from moss_core.data.windows import WindowedDataset
-from moss_core.io import CheckpointError
+from moss_core.io import CheckpointError, atomic_write_json
 from moss_core.model_files import load_parts, read_model_files
 from moss_core.recipe import checkpoint as ckpt
 from moss_core.recipe import distributed as dist_
@@ -345,9 +345,7 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
         if not (out / RUN_FILE).exists():
-            tmp = out / f".{RUN_FILE}.tmp"
-            tmp.write_text(json.dumps(_run_config(prep, 0, stages[0][0]), indent=2, sort_keys=True) + "\n")
-            tmp.replace(out / RUN_FILE)
+            atomic_write_json(out / RUN_FILE, _run_config(prep, 0, stages[0][0]), sort_keys=True)
         _truncate_metrics(out / METRICS, step)
     dist_.barrier(ctx)
     if state is not None and step >= total:

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from moss_core.io import atomic_path
+
 CACHE = Path(os.environ.get("MOSS_SIM_CACHE", Path(tempfile.gettempdir()) / "moss_sim_meshes"))
 
 
@@ -35,9 +37,8 @@ def export_stl(mesh: trimesh.Trimesh, stem: str) -> Path:
     CACHE.mkdir(parents=True, exist_ok=True)
     path = CACHE / f"{stem}_{digest}.stl"
     if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        mesh.export(tmp, file_type="stl")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            mesh.export(tmp, file_type="stl")
     return path
 
 

@@ -13,7 +13,6 @@ geometry stays the nominal one in every episode, so rendered frames do not give 
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject
 from robosuite.utils.transform_utils import convert_quat
 
+from moss_core.io import atomic_write_text
 from moss_plugins.sim.meshes import CACHE, egg_mesh, export_stl
 from moss_plugins.sim.scene import TABLE_TOP_Z
 
@@ -250,9 +250,7 @@ def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -
   </body></worldbody>
 </mujoco>"""
     path = CACHE / f"egg_{visual_radius:.4f}_{max_half_width:.4f}.xml"
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(xml)
-    os.replace(tmp, path)
+    atomic_write_text(path, xml)
     return path
 
 
