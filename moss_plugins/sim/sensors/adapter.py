@@ -82,6 +82,7 @@ class SensorAdapter:
         self.env = env
         self._sum: np.ndarray | None = None
         self._count = 0
+        self.reset()  # an adapter is usable as built: the same lookups as after an episode reset
 
     def reset(self) -> None:
         self._sum, self._count = None, 0

@@ -27,10 +27,6 @@ class TactileSensor(SensorAdapter):
     average_substeps = True
     dim = PADS * UNITS_PER_PAD * AXES
 
-    def __init__(self, env) -> None:
-        super().__init__(env)
-        self.reset()
-
     def reset(self) -> None:
         super().reset()
         """Resolve pad geoms (ids change when robosuite rebuilds the model) and lay out the units."""

@@ -18,10 +18,6 @@ class TorqueSensor(SensorAdapter):
     average_substeps = True
     dim = 7
 
-    def __init__(self, env) -> None:
-        super().__init__(env)
-        self.reset()
-
     def reset(self) -> None:
         super().reset()
         m = self.env.sim.model

@@ -20,10 +20,6 @@ class WrenchSensor(SensorAdapter):
     average_substeps = True
     dim = 6
 
-    def __init__(self, env) -> None:
-        super().__init__(env)
-        self.reset()
-
     def reset(self) -> None:
         super().reset()
         m = self.env.sim.model
