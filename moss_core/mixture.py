@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV, block_causal_mask, joint_attention
-from moss_core.fused import batch_leaves, flatten, fusable_groups, run_batched
+from moss_core.fused import FusedGroup, StackedForm, fusable_groups, stacked_form
 
 
 @dataclass
@@ -56,6 +56,13 @@ class MixtureBlock(nn.Module):
     def forward(self, x: Tensor, cond: Any) -> Tensor:  # local blocks
         raise NotImplementedError
 
+    @classmethod
+    def stacked_form(cls, blocks: Sequence[MixtureBlock]) -> StackedForm | None:
+        """G blocks of this kind with equal shapes as one computation on stacked parameters
+        (``moss_core.fused.StackedForm``), for the fused stream path; None (the default): on
+        the fused path such members run one by one."""
+        return None
+
 
 @dataclass
 class LayerKV:
@@ -90,8 +97,9 @@ def run_mixture(
              and returned so later denoising steps can pass them back.
     capture: return per joint layer the attention mass between members [B, N, M, M].
     fuse:    indices of members (MoSS: the physical streams) that may run as one batched
-             computation with the others of equal shapes (moss_core.fused); the result is
-             the per-member one up to float rounding.  Ignored under torch.compile.
+             computation with the others of equal shapes (moss_core.fused): their block
+             kinds' stacked forms on stacked parameters; the result is the per-member one
+             up to float rounding.
     read_gates: per member None or its read gates t_m [J] >= 0, one per joint layer (the
              silent start, ``moss_core.attention``): how much the ungated members' queries
              read that member's keys.  None: the paper's joint attention.
@@ -125,13 +133,19 @@ def run_mixture(
     mask = full_mask[:, query_rows]  # [B, T, S]
 
     xs = [t.x for t in tokens]
-    if torch.compiler.is_compiling():
-        # dynamo cannot trace vmap over functional_call here ("Cannot access storage of
-        # BatchedTensorImpl", torch 2.13): a compiled graph runs the members one by one
-        fuse = ()
-    groups = [FusedGroup(g, xs, tokens, positions, bounds)
-              for g in fusable_groups(members, xs, [t.cond for t in tokens], fuse)] if fuse else []
-    grouped = {i for g in groups for i in g.indices}
+    conds = [t.cond for t in tokens]
+    gated = [read_gates is not None and read_gates[i] is not None for i in range(len(members))]
+    groups: list[FusedGroup] = []
+    for indices in fusable_groups(members, xs, conds, fuse, gated) if fuse else []:
+        forms = [stacked_form([members[i].blocks[layer] for i in indices]) for layer in range(depth)]
+        if all(f is not None for f in forms):  # a block kind without a stacked form runs per member
+            groups.append(FusedGroup(indices, members, xs, conds, positions, bounds, forms))
+    grouped = {i: g for g in groups for i in g.indices}
+    # a group whose members are adjacent joins the joint attention as one run of G*T tokens
+    runs = {} if capture else {g.indices[0]: g for g in groups if g.contiguous}
+    run_gates = {}
+    if read_gates is not None:
+        run_gates = {id(g): torch.stack([read_gates[i] for i in g.indices]) for g in runs.values() if gated[g.indices[0]]}  # [G, J]
     attention = []
     joint_index = 0
     for layer in range(depth):
@@ -143,75 +157,61 @@ def run_mixture(
             xs = [x if (c is not None or i in grouped) else b(x, t.cond)
                   for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached))]
             for g in groups:
-                g.forward(blocks)
+                g.x = g.forms[layer].forward(g.x, g)
             continue
+        packed = {id(g): g.forms[layer].qkv(g.x, g) for g in groups}  # q [G, R, N, H], k, v [G, R, K, H]
         parts: list[MemberQKV | None] = [None] * len(members)
         for i, (b, x, t, c) in enumerate(zip(blocks, xs, tokens, cached)):
             if c is not None:
                 parts[i] = MemberQKV(None, c.k[joint_index], c.v[joint_index])
-            elif i not in grouped:
+            elif i in grouped:
+                g = grouped[i]
+                if g.indices[0] not in runs:
+                    j = g.indices.index(i)
+                    parts[i] = MemberQKV(*(g.member(t_, j) for t_ in packed[id(g)]))
+            else:
                 a, e = bounds[i]
                 parts[i] = b.qkv(x, t.cond, positions[:, a:e])
-        for g in groups:
-            g.qkv(blocks, parts)
         for i, qkv in enumerate(parts):
             if new_cache[i] is not None:
                 new_cache[i].k.append(qkv.k)
                 new_cache[i].v.append(qkv.v)
         gates = None if read_gates is None else [None if g is None else g[joint_index] for g in read_gates]
-        outs, mass = joint_attention(parts, mask, capture=capture, read_gates=gates)
+        entries: list[MemberQKV] = []
+        entry_gates: list[Tensor | None] = []
+        owners: list[int | FusedGroup] = []
+        for i in range(len(members)):
+            if i in runs:
+                g = runs[i]
+                entries.append(MemberQKV(*(g.to_members(t_) for t_ in packed[id(g)])))
+                gate = run_gates.get(id(g))
+                entry_gates.append(None if gate is None else gate[:, joint_index].repeat_interleave(g.T))  # [G*T]
+                owners.append(g)
+            elif i in grouped and grouped[i].indices[0] in runs:
+                continue
+            else:
+                entries.append(parts[i])
+                entry_gates.append(None if gates is None else gates[i])
+                owners.append(i)
+        outs_e, mass = joint_attention(entries, mask, capture=capture, read_gates=None if gates is None else entry_gates)
         if mass is not None:
             attention.append(mass)
+        outs: list[Tensor | None] = [None] * len(members)
+        group_attn: dict[int, Tensor] = {}
+        for owner, o in zip(owners, outs_e):
+            if isinstance(owner, FusedGroup):
+                group_attn[id(owner)] = owner.from_members(o)  # [G, R, N*H]
+            else:
+                outs[owner] = o
         xs = [x if (o is None or i in grouped) else b.finish(x, o, t.cond)
               for i, (b, x, o, t) in enumerate(zip(blocks, xs, outs, tokens))]
         for g in groups:
-            g.finish(blocks, outs)
+            attn = group_attn.get(id(g))
+            if attn is None:
+                attn = torch.stack([outs[i] for i in g.indices]).view(g.G, g.B * g.T, -1)
+            g.x = g.forms[layer].finish(g.x, attn, g)
         joint_index += 1
     for g in groups:
-        for j, i in enumerate(g.indices):
-            xs[i] = g.x[j]
+        for i, h in zip(g.indices, g.hidden()):
+            xs[i] = h
     return MixtureResult(hidden=xs, cache=new_cache if record else list(cached), attention=attention)
-
-
-class FusedGroup:
-    """Members of equal shapes running through the layers as one batched computation.
-
-    x [G, B, T, D] is kept stacked from layer to layer; the conditioning and the RoPE
-    positions are batched once per mixture pass (a leaf every member shares stays shared)."""
-
-    def __init__(self, indices: list[int], xs: list[Tensor | None], tokens: list[MemberTokens], positions: Tensor,
-                 bounds: list[tuple[int, int]]):
-        self.indices = indices
-        self.x = torch.stack([xs[i] for i in indices])  # [G, B, T, D]
-        flat, rebuilds = [], []
-        for i in indices:
-            leaves, rebuild = flatten(tokens[i].cond)
-            flat.append(leaves)
-            rebuilds.append(rebuild)
-        self.cond, self.cond_dims = batch_leaves(flat)
-        self.rebuild_cond = rebuilds[0]
-        self.positions = torch.stack([positions[:, bounds[i][0]:bounds[i][1]] for i in indices])  # [G, B, T]
-
-    def _blocks(self, blocks: Sequence[nn.Module]) -> list[nn.Module]:
-        return [blocks[i] for i in self.indices]
-
-    def forward(self, blocks: Sequence[nn.Module]) -> None:
-        """A local layer: x <- block(x, cond)."""
-        n = len(self.cond)
-        self.x = run_batched(self._blocks(blocks), "forward", [self.x, *self.cond], [0, *self.cond_dims],
-                             lambda v: (v[0], self.rebuild_cond(v[1:1 + n])))
-
-    def qkv(self, blocks: Sequence[nn.Module], parts: list[MemberQKV | None]) -> None:
-        """A joint layer, first half: each member's q [B, T, N, H], k, v into ``parts``."""
-        n = len(self.cond)
-        out = run_batched(self._blocks(blocks), "qkv", [self.x, self.positions, *self.cond], [0, 0, *self.cond_dims],
-                          lambda v: (v[0], self.rebuild_cond(v[2:2 + n]), v[1]))
-        for j, i in enumerate(self.indices):
-            parts[i] = MemberQKV(out.q[j], out.k[j], out.v[j])
-
-    def finish(self, blocks: Sequence[nn.Module], outs: list[Tensor | None]) -> None:
-        """A joint layer, second half: x <- finish(x, this member's attention output)."""
-        n = len(self.cond)
-        attn = torch.stack([outs[i] for i in self.indices])  # [G, B, T, N*H]
-        self.x = run_batched(self._blocks(blocks), "finish", [self.x, attn, *self.cond], [0, 0, *self.cond_dims],
-                             lambda v: (v[0], v[1], self.rebuild_cond(v[2:2 + n])))

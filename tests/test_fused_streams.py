@@ -51,15 +51,15 @@ def close(a, b):
 
 
 def spy_batched(monkeypatch) -> list[int]:
-    """Count the fused calls (group sizes) the mixture makes."""
+    """Record the size of every fused group the mixture runs."""
     calls: list[int] = []
-    real = mixture.run_batched
 
-    def counting(blocks, *args, **kw):
-        calls.append(len(blocks))
-        return real(blocks, *args, **kw)
+    class Counting(mixture.FusedGroup):
+        def __init__(self, indices, *args, **kw):
+            calls.append(len(indices))
+            super().__init__(indices, *args, **kw)
 
-    monkeypatch.setattr(mixture, "run_batched", counting)
+    monkeypatch.setattr(mixture, "FusedGroup", Counting)
     return calls
 
 
@@ -69,7 +69,10 @@ def test_fused_equals_per_stream_loss_gradients_and_sample(expert_name, monkeypa
     loop_loss, loop_grads, loop_sample = run(model, batch, fused=False)
     calls = spy_batched(monkeypatch)
     fused_loss, fused_grads, fused_sample = run(model, batch, fused=True)
-    assert calls and set(calls) == {len(STREAMS)}, "the fused path did not batch the three streams"
+    if expert_name == "tiny":  # its block kind has no stacked form: on the fused path it runs per member
+        assert calls == []
+    else:
+        assert calls and set(calls) == {len(STREAMS)}, "the fused path did not batch the three streams"
     assert set(loop_loss) == set(fused_loss)
     for k in loop_loss:
         close(fused_loss[k], loop_loss[k])

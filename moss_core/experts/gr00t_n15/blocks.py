@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from moss_core.attention import MemberQKV
 from moss_core.experts.base import MixtureBlock
+from moss_core.experts.gr00t_n15.stacked import StackedDiTCrossBlock, StackedDiTSelfBlock
 
 
 # -- conditioning ------------------------------------------------------------------------------
@@ -237,6 +238,11 @@ class DiTCrossBlock(_DiTBlock):
     def __init__(self, dim: int, heads: int, head_dim: int, cross_dim: int, dropout: float = 0.0):
         super().__init__(dim, heads, head_dim, cross_dim, dropout)
 
+    @classmethod
+    def stacked_form(cls, blocks) -> StackedDiTCrossBlock:
+        """The fused stream path's form of G such blocks (stacked.py)."""
+        return StackedDiTCrossBlock(blocks)
+
     def forward(self, x: Tensor, cond: DiTCond) -> Tensor:
         """x [B, T, D], cond.memory [B, S, Dc] -> [B, T, D]"""
         p = self.attn1.project(self.norm1(x, cond.temb), cond.memory)
@@ -254,6 +260,11 @@ class DiTSelfBlock(_DiTBlock):
 
     def __init__(self, dim: int, heads: int, head_dim: int, dropout: float = 0.0):
         super().__init__(dim, heads, head_dim, None, dropout)
+
+    @classmethod
+    def stacked_form(cls, blocks) -> StackedDiTSelfBlock:
+        """The fused stream path's form of G such blocks (stacked.py)."""
+        return StackedDiTSelfBlock(blocks)
 
     def qkv(self, x: Tensor, cond: DiTCond, positions: Tensor) -> MemberQKV:
         """x [B, T, D] -> q, k, v [B, T, N, H] of AdaLN(x); no RoPE (positions unused)."""

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from moss_core.attention import MemberQKV
 from moss_core.experts.base import MixtureBlock
 from moss_core.experts.pi0.config import GemmaConfig
+from moss_core.experts.pi0.stacked import StackedGemmaBlock
 
 RMS_EPS = 1e-6  # Gemma's rms_norm_eps (openpi RMSNorm, HF GemmaConfig)
 ROPE_MAX_WAVELENGTH = 10_000.0  # Gemma's rope_theta
@@ -106,6 +107,11 @@ class GemmaBlock(MixtureBlock):
         self.self_attn = GemmaAttention(cfg)
         self.post_attention_layernorm = RMSNorm(cfg.width)
         self.mlp = GemmaMLP(cfg)
+
+    @classmethod
+    def stacked_form(cls, blocks) -> StackedGemmaBlock:
+        """The fused stream path's form of G such blocks (stacked.py)."""
+        return StackedGemmaBlock(blocks, ROPE_MAX_WAVELENGTH)
 
     def qkv(self, x: Tensor, cond: Any, positions: Tensor) -> MemberQKV:
         """x [B, T, D], positions [B, T] -> q [B, T, N, H], k/v [B, T, K, H] (RoPE on q, k).
