@@ -18,7 +18,7 @@ expert/size/batch/mode, and beside it the FLOP ratio counted by ``moss_core.buil
 numbers from a busy machine are not worth publishing.
 
 On CUDA (when present) the same cases run under bf16 autocast, timed with synchronisation.
---quick: gr00t_n15 only, batch 1, 0 and 2 streams, eager, 5 repeats, no full size (a check
+--quick: both experts, batch 1, 0, 2 and 4 streams, eager, 5 repeats, no full size (a check
 that the script works, not a measurement).
 """
 
@@ -122,12 +122,26 @@ def cases_for(args) -> list[Case]:
     return out
 
 
+def markdown_table(rows: list[dict], where: str, repeats: int, load: float) -> str:
+    """The rows as a markdown table for docs/performance.md."""
+    head = ("| expert | size | batch | streams | path | ms/chunk | IQR | x bare | FLOP x bare | latency / FLOP | loop / fused |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = [f"ms per action chunk ({where}, median of {repeats} interleaved rounds, load {load:.2f} at start)", "", head]
+    for r in rows:
+        speed = "" if r["loop_over_fused"] is None else f"{r['loop_over_fused']:.2f}"
+        lines.append(f"| {r['expert']} | {r['size']} | {r['batch']} | {'+' + str(r['streams']) if r['streams'] else 'bare'} | "
+                     f"{r['path']} | {r['ms_median']:.1f} | {r['ms_q3'] - r['ms_q1']:.1f} | {r['x_bare']:.2f} | "
+                     f"{r['flop_x_bare']:.2f} | {r['x_bare'] / r['flop_x_bare']:.2f} | {speed} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="a fast check of the script, not a measurement")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--full-repeats", type=int, default=3, help="rounds for the full-size cases (seconds per chunk on CPU)")
     ap.add_argument("--experts", default="gr00t_n15,pi0")
     ap.add_argument("--batches", default="1,32")
     ap.add_argument("--streams", default="0,1,2,3,4")
@@ -136,7 +150,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/latency.json"))
     args = ap.parse_args()
     if args.quick:
-        args.experts, args.batches, args.streams = "gr00t_n15", "1", "0,2"
+        args.experts, args.batches, args.streams = "gr00t_n15,pi0", "1", "0,2,4"
         args.no_compile, args.no_full, args.repeats, args.warmup = True, True, 5, 1
     args.experts = args.experts.split(",")
     args.batches = [int(b) for b in args.batches.split(",")]
@@ -157,8 +171,8 @@ def main() -> None:
                 c.run()
     rng = random.Random(0)
     with console.status("timing (interleaved rounds)..."):
-        for _ in range(args.repeats):
-            order = list(cases)
+        for r in range(args.repeats):
+            order = [c for c in cases if c.size != "full" or r < args.full_repeats]
             rng.shuffle(order)
             for c in order:
                 t0 = time.perf_counter()
@@ -190,6 +204,7 @@ def main() -> None:
                       f"{med:.1f}", f"{q[2] - q[0]:.1f}", f"{lat_ratio:.2f}", f"{flop_ratio:.2f}",
                       f"{lat_ratio / flop_ratio:.2f}", "" if speedup is None else f"{speedup:.2f}")
     console.print(table)
+    print(markdown_table(rows, where, args.repeats, load))
     atomic_write_json(args.out, {"device": where, "load_average": load, "torch": torch.__version__,
                                  "repeats": args.repeats, "rows": rows})
     console.print(f"wrote {args.out}")

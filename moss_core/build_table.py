@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 from typing import Any
 from unittest import mock
@@ -98,10 +100,13 @@ def count_flops(model: MossModel, context_tokens: int = 256) -> FlopCount:
 
 
 def _meta_twin(model: MossModel, build_from_config) -> MossModel:
-    if next(model.parameters()).is_meta:
+    """The model on the meta device, on the per-stream path: the counter credits FLOPs to the
+    modules that run them, and the fused path runs a stream group outside its modules (the
+    FLOPs are the same on both paths)."""
+    if next(model.parameters()).is_meta and not model.config.fused_streams:
         return model
     with torch.device("meta"):
-        return build_from_config(model.config)
+        return build_from_config(dataclasses.replace(model.config, fused_streams=False))
 
 
 def _subtree_flops(per_module: dict[str, int], prefix: str) -> int:
