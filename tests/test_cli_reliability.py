@@ -33,23 +33,23 @@ def one_error_line(res, needle):
     assert needle in lines[0], lines[0]
 
 
-def test_build_out_refuses_a_model_or_run_and_force_replaces(tmp_path):
+def test_build_out_refuses_a_model_or_run_and_force_replaces(tmp_path, moss_cli):
     out = tmp_path / "model"
     args = ["build", "--embodiment", "robosuite_panda", "--modalities", "torque", "--expert", "pi0", "--out", str(out)]
-    assert moss(*args).returncode == 0
+    assert moss_cli(*args).returncode == 0
     before = (out / "model.safetensors").read_bytes()
-    one_error_line(moss(*args), "already holds config.json, model.safetensors")
+    one_error_line(moss_cli(*args), "already holds config.json, model.safetensors")
     assert (out / "model.safetensors").read_bytes() == before
     run = tmp_path / "run"
     (run / "final").mkdir(parents=True)
-    one_error_line(moss(*args[:-1], str(run)), "already holds final")
-    assert moss(*args, "--force").returncode == 0
+    one_error_line(moss_cli(*args[:-1], str(run)), "already holds final")
+    assert moss_cli(*args, "--force").returncode == 0
 
 
-def test_an_unwritable_out_fails_before_building(tmp_path):
+def test_an_unwritable_out_fails_before_building(tmp_path, moss_cli):
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
-    res = moss("build", "--modalities", "torque", "--out", str(blocker / "model"))
+    res = moss_cli("build", "--modalities", "torque", "--out", str(blocker / "model"))
     one_error_line(res, str(blocker))
     assert "building" not in res.stdout
 
@@ -87,7 +87,7 @@ def test_embodiment_dims_must_be_positive_integers(tmp_path, value, shown):
         EmbodimentSpec.from_toml(path)
 
 
-def test_a_bad_embodiment_file_through_the_cli(tmp_path):
+def test_a_bad_embodiment_file_through_the_cli(tmp_path):  # the real entry point: exit code 2
     path = tmp_path / "arm.toml"
     path.write_text('name = "arm"\n[action]\ndim = -2\n[state]\ndim = 3\n')
     one_error_line(moss("build", "--embodiment", str(path), "--modalities", ""), f"{path}: [action] dim")
@@ -123,13 +123,13 @@ def test_ctrl_c_prints_how_to_resume(tmp_path, monkeypatch):
     assert f"resume with: moss train --resume {tmp_path / 'run'}" in res.output
 
 
-@pytest.mark.slow
-def test_two_concurrent_collect_appends_leave_a_loadable_dataset(tmp_path):
+@pytest.mark.slow  # robosuite episodes in three processes
+def test_two_concurrent_collect_appends_leave_a_loadable_dataset(tmp_path, moss_cli):
     from moss_core.data.lerobot import LeRobotDataset
 
     out = tmp_path / "ds"
     base = ["collect", "--task", "SortByWeight", "--out", str(out)]
-    assert moss(*base, "--episodes", "1").returncode == 0
+    assert moss_cli(*base, "--episodes", "1").returncode == 0  # the dataset both processes append to
     procs = [subprocess.Popen(MOSS + base + ["--episodes", "2", "--append", "--seed", str(s)], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, env=dict(os.environ)) for s in (100, 200)]
     results = [(p.wait(timeout=600), p.stderr.read()) for p in procs]

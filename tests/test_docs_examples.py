@@ -110,6 +110,8 @@ def resolve_target(target: str):
 
 def test_plugins_md_has_the_tutorial_blocks():
     assert len(code_blocks("python")) >= 5 and len(code_blocks("toml")) >= 3 and len(code_blocks("bash")) >= 2
+    commands = bash_commands()
+    assert any(c.startswith("moss ") for c in commands) and any(c.startswith("pytest ") for c in commands)
 
 
 @pytest.mark.parametrize("index", range(len(code_blocks("python"))))
@@ -143,7 +145,13 @@ def test_toml_block_parses_and_its_entry_points_resolve(index):
         assert EmbodimentSpec.from_dict(data).sensors
 
 
-def test_every_bash_command_runs(proximity, tiny_expert, monkeypatch):
+def bash_commands() -> list[str]:
+    return [line for block in code_blocks("bash") for line in block.splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("command", [pytest.param(c, marks=pytest.mark.slow) if c.startswith("pytest ") else c
+                                     for c in bash_commands()])  # slow: a pytest process
+def test_every_bash_command_runs(command, proximity, tiny_expert, monkeypatch):
     """`moss ...` lines run in-process (with the examples registered); `pytest FILE` runs FILE."""
     import shlex
     import subprocess
@@ -155,16 +163,13 @@ def test_every_bash_command_runs(proximity, tiny_expert, monkeypatch):
 
     root = EXAMPLES.parents[1]
     monkeypatch.chdir(root)
-    commands = [line for block in code_blocks("bash") for line in block.splitlines() if line.strip()]
-    assert any(c.startswith("moss ") for c in commands) and any(c.startswith("pytest ") for c in commands)
-    for command in commands:
-        words = shlex.split(command)
-        if words[0] == "moss":
-            result = CliRunner().invoke(app, words[1:])
-            assert result.exit_code == 0, (command, result.output)
-        else:
-            assert words[0] == "pytest", f"docs/plugins.md shows a command this test cannot run: {command}"
-            run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *words[1:]],
-                                 cwd=root, capture_output=True, text=True, timeout=300, check=False)
-            assert run.returncode == 0, (command, run.stdout[-3000:], run.stderr[-3000:])
-            assert " passed" in run.stdout and "skipped" not in run.stdout
+    words = shlex.split(command)
+    if words[0] == "moss":
+        result = CliRunner().invoke(app, words[1:])
+        assert result.exit_code == 0, (command, result.output)
+    else:
+        assert words[0] == "pytest", f"docs/plugins.md shows a command this test cannot run: {command}"
+        run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *words[1:]],
+                             cwd=root, capture_output=True, text=True, timeout=300, check=False)
+        assert run.returncode == 0, (command, run.stdout[-3000:], run.stderr[-3000:])
+        assert " passed" in run.stdout and "skipped" not in run.stdout

@@ -122,6 +122,27 @@ def test_evaluation_runs_on_one_torch_thread_and_restores(monkeypatch):
         torch.set_num_threads(before)
 
 
+def test_robosuite_logger_passes_info_and_warnings_only_when_verbose():
+    """The gate `moss collect/eval --verbose` opens, checked on robosuite's logger in this process."""
+    import logging
+
+    from moss_plugins.sim.verbosity import ROBOSUITE_LOGGER, set_verbose
+
+    logger = logging.getLogger(ROBOSUITE_LOGGER)
+
+    def passes(level: int) -> bool:
+        return bool(logger.filter(logger.makeRecord(ROBOSUITE_LOGGER, level, __file__, 0, "msg", (), None)))
+
+    try:
+        set_verbose(False)
+        assert not passes(logging.INFO) and not passes(logging.WARNING) and passes(logging.ERROR)
+        set_verbose(True)
+        assert passes(logging.INFO) and passes(logging.WARNING)
+    finally:
+        set_verbose(False)
+
+
+@pytest.mark.slow  # two `moss collect` processes, each importing robosuite and simulating an episode
 def test_robosuite_log_lines_only_with_verbose(tmp_path):
     import subprocess
 

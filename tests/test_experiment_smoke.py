@@ -5,12 +5,14 @@ read back holds the attention and prediction entities.  (Numbers are not checked
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 CONFIG = Path(__file__).parent / "data" / "experiment_tiny.toml"
+EPISODES = tomllib.loads(CONFIG.read_text())["eval"]["episodes"]
 
 
 @pytest.fixture(scope="module")
@@ -22,6 +24,7 @@ def run(tmp_path_factory):
     return out, r
 
 
+@pytest.mark.slow  # the whole experiment: robosuite episodes in process pools
 def test_every_phase_writes_its_files(run):
     out, _ = run
     from moss_core.data.lerobot import LeRobotDataset
@@ -35,7 +38,7 @@ def test_every_phase_writes_its_files(run):
     assert len(results) == 2 * (2 + 1 + 1 + 1)  # tasks x (base s0,s1 + moss + moss@dead + pi0)
     for p in (out / "results").glob("*.json"):
         r = json.loads(p.read_text())
-        assert r["episodes"] == 2 and 0 <= r["successes"] <= 2 and len(r["ci95"]) == 2
+        assert r["episodes"] == EPISODES and 0 <= r["successes"] <= EPISODES and len(r["ci95"]) == 2
     summary = json.loads((out / "results.json").read_text())
     assert summary["format"] == "moss.results/1" and len(summary["rows"]) == len(results)
     md = (out / "results.md").read_text()
@@ -50,6 +53,7 @@ def test_every_phase_writes_its_files(run):
     assert set(timings) == {"collect", "pretrain", "finetune", "evaluate", "report"}
 
 
+@pytest.mark.slow
 def test_rerun_recording_has_attention_and_predictions(run):
     out, _ = run
     from moss_core.viz.rerun_recording import entities, read_series
@@ -64,12 +68,12 @@ def test_rerun_recording_has_attention_and_predictions(run):
     assert len(steps) >= 2 and np.all(np.isfinite(z))
 
 
-def test_rerun_resumes_without_redoing_work(run):
+@pytest.mark.slow
+def test_rerun_resumes_without_redoing_work(run, moss_cli):
     out, _ = run
     before = {p: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")}
     final = (out / "runs" / "moss_tt_s0" / "final" / "model.safetensors").stat().st_mtime_ns
-    r = subprocess.run([sys.executable, "-m", "moss_core.cli", "experiment", str(CONFIG), "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
+    r = moss_cli("experiment", str(CONFIG), "--out", str(out))  # every phase done: nothing to fork
     assert r.returncode == 0, r.stderr[-2000:]
     assert {p: p.stat().st_mtime_ns for p in (out / "results").glob("*.json")} == before
     assert (out / "runs" / "moss_tt_s0" / "final" / "model.safetensors").stat().st_mtime_ns == final

@@ -9,6 +9,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 SIMULATOR = ("robosuite", "mujoco", "gymnasium", "trimesh")
 
 # Hides the simulator packages from every import, as in an install without moss[sim].
@@ -68,6 +70,15 @@ def test_the_hiding_works(tmp_path):
     assert probe.returncode != 0 and "hidden: core-only install" in probe.stderr
 
 
+def test_fixtures_arrive_through_the_pytest11_entry_point_in_this_session(request):
+    """The fast check: this very session loaded the plugin by its entry-point name, fixtures and all."""
+    plugin = request.config.pluginmanager.get_plugin("moss")  # setuptools plugins register under the entry point's name
+    assert plugin is not None and plugin.__name__ == "moss_plugins.pytest_fixtures"
+    assert request.getfixturevalue("moss_task") == "SortByWeight" and request.getfixturevalue("moss_seed") == 0
+    assert all(callable(getattr(plugin, name, None)) for name in ("moss_sim_env", "moss_demo_episode", "moss_modalities"))
+
+
+@pytest.mark.slow  # a pytest process (as are the next three)
 def test_fixtures_are_registered_through_the_entry_point_without_a_simulator(tmp_path):
     (tmp_path / "test_core.py").write_text(CORE_TEST)
     listing = _pytest(tmp_path, True, "--fixtures", "test_core.py")
@@ -77,6 +88,7 @@ def test_fixtures_are_registered_through_the_entry_point_without_a_simulator(tmp
     assert "moss_plugins/pytest_fixtures.py" in listing.stdout
 
 
+@pytest.mark.slow
 def test_pytest_starts_and_runs_core_tests_without_a_simulator(tmp_path):
     (tmp_path / "test_core.py").write_text(CORE_TEST)
     run = _pytest(tmp_path, True, "test_core.py")
@@ -84,12 +96,14 @@ def test_pytest_starts_and_runs_core_tests_without_a_simulator(tmp_path):
     assert "1 passed" in run.stdout
 
 
+@pytest.mark.slow
 def test_collection_imports_no_simulator_even_when_installed(tmp_path):
     (tmp_path / "test_core.py").write_text(CORE_TEST)
     run = _pytest(tmp_path, False, "test_core.py")
     assert run.returncode == 0, run.stdout + run.stderr
 
 
+@pytest.mark.slow
 def test_a_simulator_fixture_without_a_simulator_says_what_to_install(tmp_path):
     (tmp_path / "test_sim.py").write_text(SIM_TEST)
     run = _pytest(tmp_path, True, "test_sim.py")

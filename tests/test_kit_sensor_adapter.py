@@ -89,7 +89,7 @@ def _message(spec, **kwargs) -> str:
     return str(caught.value)
 
 
-@pytest.mark.parametrize("name", ["tactile", "torque", "wrench"])
+@pytest.mark.parametrize("name", ["tactile", *(pytest.param(n, marks=pytest.mark.slow) for n in ("torque", "wrench"))])
 def test_builtin_adapters_pass(name):
     check_sensor_adapter(REGISTRY.get("modalities", name), task="SortByWeight", seed=0)
 
@@ -158,6 +158,7 @@ def test_a_reading_mostly_beyond_its_range_is_named():
     assert "check the reading's units or the range" in msg
 
 
+@pytest.mark.slow  # a demonstrator episode; the pass path stays fast in test_a_sound_throwaway_adapter_passes
 def test_a_range_the_readings_fit_passes():
     check_sensor_adapter(_ranged(_spec(EefHeight, units="m"), 0.5))
 

@@ -52,14 +52,10 @@ def test_weights_with_streams_save_and_reload_bit_identical(checkpoint, tmp_path
     assert got.keys() == ref_state.keys() and all(torch.equal(got[k], ref_state[k]) for k in got)
 
 
-def test_cli_build_with_weights_marks_checkpoint_parameters(checkpoint):
-    import subprocess
-    import sys
-
+def test_cli_build_with_weights_marks_checkpoint_parameters(checkpoint, moss_cli):
     name, _, path = checkpoint
-    r = subprocess.run([sys.executable, "-m", "moss_core.cli", "build", "--embodiment", "robosuite_panda",
-                        "--modalities", "tactile", "--expert", name, "--weights", str(path)],
-                       capture_output=True, text=True, timeout=300)
+    r = moss_cli("build", "--embodiment", "robosuite_panda", "--modalities", "tactile", "--expert", name,
+                 "--weights", str(path))
     assert r.returncode == 0, r.stderr
     rows = {line.split("│")[1].strip(): line for line in r.stdout.splitlines() if line.count("│") > 3}
     assert any("checkpoint" in v for k, v in rows.items() if k.startswith("expert:"))

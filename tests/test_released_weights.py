@@ -9,8 +9,6 @@ import copy
 import dataclasses
 import json
 import re
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -194,11 +192,9 @@ def bad_checkpoints(weights, tmp_path):
     }
 
 
-def test_bad_checkpoints_fail_in_one_line_with_exit_2(weights, dataset, tmp_path):
+def test_bad_checkpoints_fail_in_one_line_with_exit_2(weights, dataset, tmp_path, moss_cli):
     for what, (path, pattern) in bad_checkpoints(weights, tmp_path).items():
-        r = subprocess.run([sys.executable, "-m", "moss_core.cli", "build", "--embodiment", "robosuite_panda",
-                            "--modalities", "torque", "--weights", path], capture_output=True, text=True, timeout=300,
-                           check=False)
+        r = moss_cli("build", "--embodiment", "robosuite_panda", "--modalities", "torque", "--weights", path)
         assert r.returncode == 2, (what, r.stderr)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), (what, r.stderr)

@@ -19,10 +19,10 @@ runner = CliRunner()
 
 def test_collect_writes_a_readable_dataset(tmp_path):
     out = tmp_path / "sort"
-    res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "2", "--out", str(out), "--seed", "4"])
+    res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out), "--seed", "4"])
     assert res.exit_code == 0, res.output
     ds = LeRobotDataset(out)
-    assert len(ds.episodes) == 2
+    assert len(ds.episodes) == 1
     for key, dim in (("observation.state", 9), ("observation.environment_state", 10), ("action", 7),
                      ("observation.tactile", 30), ("observation.torque", 7), ("observation.wrench", 6)):
         assert ds.arrays[key].shape[1:] == (dim,), key
@@ -35,7 +35,7 @@ def test_collect_writes_a_readable_dataset(tmp_path):
     # append with the same schema adds episodes; without --append the folder is refused
     res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out), "--append"])
     assert res.exit_code == 0, res.output
-    assert len(LeRobotDataset(out).episodes) == 3
+    assert len(LeRobotDataset(out).episodes) == 2
     res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out)])
     assert res.exit_code != 0 and "already holds a dataset" in res.output and "--append" in res.output
 
@@ -95,12 +95,13 @@ def test_evaluate_runs_chunks_and_reports(monkeypatch):
     monkeypatch.setattr(env_mod, "MossSimEnv", Capturing)
     policy = ExpertChunkPolicy(env=None, horizon=4)
     holder["policy"] = policy
-    res = evaluate(policy, "SortByWeight", episodes=2, seed=1000, n_action_steps=1, dead=("torque",))
-    assert res["episodes"] == 2 and res["successes"] == 2 and res["failures"] == {}
+    episodes = 1  # the loop's bookkeeping holds for any count; each episode is a robosuite episode
+    res = evaluate(policy, "SortByWeight", episodes=episodes, seed=1000, n_action_steps=1, dead=("torque",))
+    assert res["episodes"] == episodes and res["successes"] == episodes and res["failures"] == {}
     assert policy.calls == sum(r["steps"] for r in res["per_episode"])  # n_action_steps=1: one query per step
     assert policy.observed == 0
     assert set(policy.dead_seen) == {("torque",)}
-    assert res["ci95"] == pytest.approx(list(wilson_interval(2, 2)))
+    assert res["ci95"] == pytest.approx(list(wilson_interval(episodes, episodes)))
     json.dumps(res)  # JSON-able
     # chunking: a query every 3 steps, the frames in between are observed; every frame is seen once
     policy.calls = 0
@@ -124,6 +125,7 @@ def test_wilson_interval_properties():
     assert wilson_interval(50, 100)[1] - wilson_interval(50, 100)[0] < hi - lo  # more data, narrower
 
 
+@pytest.mark.slow  # robosuite episodes, training, a recorded evaluation
 def test_collect_train_eval_end_to_end(tmp_path):
     """A real MossPolicy checkpoint (few steps, untrained) runs through `moss eval` to a results file."""
     data, run, out = tmp_path / "data", tmp_path / "run", tmp_path / "res.json"

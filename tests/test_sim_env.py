@@ -46,6 +46,7 @@ def test_hidden_value_is_not_in_environment_state(env):
     assert np.abs(obs_a["observation.environment_state"][2:7] - obs_b["observation.environment_state"][2:7]).max() < 2e-3
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_blind_expert_fails_when_it_guesses_wrong():
     env = MossSimEnv("SortByWeight")
     try:

@@ -88,6 +88,7 @@ def test_every_failure_reason_is_execution_or_decision_once_per_task():
     assert failure_kind(TASKS["SortByWeight"], "wrong_side") == "decision"
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_what_the_blind_expert_fails_by_is_the_decision():
     """The blind twin executes the privileged script and only guesses the hidden value, so each of
     its failures must be classified as the hidden decision."""
@@ -130,7 +131,8 @@ class StallingPolicy:
         return SimpleNamespace(actions=a[None], futures={}, attention=None)
 
 
-@pytest.mark.parametrize("name", sorted(TASKS))
+@pytest.mark.parametrize("name", [n if n == "SortByWeight" else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in sorted(TASKS)])  # slow: robosuite episodes (one task stays fast)
 def test_progress_latches_phases_in_order_and_says_where_a_timeout_stalled(name):
     env = MossSimEnv(name)
     try:

@@ -1,7 +1,7 @@
 """A third-party modality end to end through the `moss` CLI: collect, train, eval and --rerun.
 
-The plugin is a throwaway package (a modality with its own robosuite adapter) installed into a
-target folder the `moss` subprocesses see through PYTHONPATH, and an embodiment TOML that adds its
+The plugin is a throwaway package (a modality with its own robosuite adapter) installed (once per
+session, conftest's ``plugin_site``) into a target folder the `moss` subprocesses see through PYTHONPATH, and an embodiment TOML that adds its
 sensor to the simulated Panda.  Training is a few steps: this checks plumbing, not learning.
 """
 
@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 
-from test_cli_and_plugins import install, make_plugin, run_moss
+import pytest
+from test_cli_and_plugins import run_moss
 
 PLUGIN = """
 import os
@@ -59,9 +60,9 @@ dim = 4
 TINY = ["expert_overrides={horizon = 4}", "batch_size=4", "stage1.steps=1", "stage2.steps=2", "log_every=1"]
 
 
-def test_plugin_modality_collect_train_eval_rerun(tmp_path):
-    site = install([make_plugin(tmp_path / "src", "moss-gap", "moss_gap", {"moss.modalities": {"gap": "moss_gap:gap"}},
-                                PLUGIN)], tmp_path / "site")
+@pytest.mark.slow  # robosuite episodes in four `moss` processes
+def test_plugin_modality_collect_train_eval_rerun(tmp_path, plugin_site):
+    site = plugin_site("moss-gap", "moss_gap", {"moss.modalities": {"gap": "moss_gap:gap"}}, PLUGIN)
     emb = tmp_path / "gap_panda.toml"
     emb.write_text(EMBODIMENT)
     data, run = tmp_path / "data", tmp_path / "run"

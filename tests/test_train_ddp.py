@@ -8,6 +8,7 @@ import json
 import os
 import socket
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
@@ -45,6 +46,7 @@ def _run(tmp_path, data, strategy):
     return out, dump
 
 
+@pytest.mark.slow  # two spawned processes, twice
 def test_ddp_ranks_identical_and_fsdp_matches_ddp(tmp_path):
     from safetensors.torch import load_file
 
