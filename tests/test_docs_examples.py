@@ -53,6 +53,25 @@ def test_user_backbone():
         REGISTRY.unregister("backbones", "statemlp")
 
 
+def test_command_plugin_adds_its_command_and_prints_the_sensors():
+    """The docs' `moss sensors franka`, on a fresh app through the registry's `commands` group."""
+    import typer
+    from sensors_command import register
+    from typer.testing import CliRunner
+
+    from moss_core.cli.app import register_commands
+
+    REGISTRY.register("commands", "sensors", register, package="docs-example")
+    try:
+        app = typer.Typer()
+        register_commands(app)
+        result = CliRunner().invoke(app, ["sensors", "franka"])
+    finally:
+        REGISTRY.unregister("commands", "sensors")
+    assert result.exit_code == 0, result.output
+    assert result.output.splitlines() == ["tactile  30-d  15 Hz", "torque  7-d  15 Hz"]
+
+
 def test_sensor_adapter_feeds_the_simulator(proximity):
     from moss_plugins.sim.env import MossSimEnv
 
@@ -135,6 +154,9 @@ def test_toml_block_parses_and_its_entry_points_resolve(index):
     for group, entries in groups.items():
         for name, target in entries.items():
             obj = resolve_target(target)
+            if group == "moss.commands":  # a register(app) callable
+                assert callable(obj), (group, name, obj)
+                continue
             kind = kinds[group]
             assert isinstance(obj, kind) or (isinstance(obj, type) and issubclass(obj, kind)), (group, name, obj)
             if group == "moss.modalities":
