@@ -191,7 +191,8 @@ def test_every_bash_command_runs(command, proximity, tiny_expert, monkeypatch):
         assert result.exit_code == 0, (command, result.output)
     else:
         assert words[0] == "pytest", f"docs/plugins.md shows a command this test cannot run: {command}"
-        run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *words[1:]],
+        # -n 0: one process (this repository's addopts would start a pytest-xdist worker per core)
+        run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0", *words[1:]],
                              cwd=root, capture_output=True, text=True, timeout=300, check=False)
         assert run.returncode == 0, (command, run.stdout[-3000:], run.stderr[-3000:])
         assert " passed" in run.stdout and "skipped" not in run.stdout
