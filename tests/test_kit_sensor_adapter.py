@@ -113,12 +113,14 @@ def test_reading_of_the_wrong_size_is_named():
     assert "modality 'probe': adapter ShortReading: read() returned shape (3,) at frame 0, expected (4,) (dim)" == msg
 
 
+@pytest.mark.slow  # a demonstrator episode (the instant failures above and the sound adapter stay fast)
 def test_zeros_on_contact_are_named():
     msg = _message(_spec(PadForceOnWrongGeoms))
     assert msg.startswith("modality 'probe': adapter PadForceOnWrongGeoms reads all zeros on contact")
     assert "SortByWeight demonstrator episode (seed 0)" in msg
 
 
+@pytest.mark.slow  # a demonstrator episode (the instant failures above and the sound adapter stay fast)
 def test_a_reading_that_never_changes_is_named():
     msg = _message(_spec(Constant))
     assert "adapter Constant does not react to contact or approach" in msg
@@ -129,6 +131,7 @@ def test_float64_is_named():
     assert "read() returned dtype float64 at frame 0, expected float32" in msg
 
 
+@pytest.mark.slow  # a demonstrator episode (the instant failures above and the sound adapter stay fast)
 def test_reset_that_keeps_state_is_named():
     msg = _message(_spec(LowestSoFar))
     assert "adapter LowestSoFar: reset() does not restore a fresh adapter's state" in msg
@@ -151,6 +154,7 @@ def _ranged(spec: ModalitySpec, saturation: float) -> ModalitySpec:
     return spec
 
 
+@pytest.mark.slow  # a demonstrator episode (the instant failures above and the sound adapter stay fast)
 def test_a_reading_mostly_beyond_its_range_is_named():
     spec = _ranged(_spec(EefHeight, units="m", channel_names=("a", "b", "c", "d")), 0.01)  # the eef stays > 1 cm up
     msg = _message(spec)
