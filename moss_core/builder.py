@@ -133,7 +133,9 @@ def build_policy(
              recorded against); ``expert_overrides`` are set on top of the checkpoint's config
              (e.g. ``mask_vl_padding=False``; one that changes a tensor shape is an error naming
              the tensor); the streams and backbone stay freshly initialised, the backbone sized
-             to the width the expert attends to (``cond_dim``).  The loader's report is kept as
+             to the width the expert attends to (``cond_dim``), except a backbone class with
+             ``reads_expert_checkpoint`` (``paligemma``), which without a ``weights`` option of
+             its own loads its half of the same checkpoint (pi0 whole).  The loader's report is kept as
              ``model.weights_report``, ``{"path", "sha256"}`` of the files as ``model.weights_source``.
     fused_streams: run streams of equal shapes as one batched computation per block
              (moss_core.fused); the weights are the same either way
@@ -150,6 +152,10 @@ def build_policy(
         expert_overrides = config_overrides(loaded.config, expert_cls.configs[size])
         source = {"path": str(Path(weights).resolve()), "sha256": checkpoint_digest(weights),
                   "layout": released_layout(report)}
+        backbone_cls = REGISTRY.get("backbones", backbone)
+        if getattr(backbone_cls, "reads_expert_checkpoint", False) and "weights" not in (backbone_kwargs or {}):
+            # a whole VLA checkpoint (pi0 + PaliGemma): the backbone's half comes from the same files
+            backbone_kwargs = {**(backbone_kwargs or {}), "weights": source["path"]}
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
         backbone_kwargs, expert_overrides, fused_streams, silent_start, stream_width,

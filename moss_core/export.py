@@ -7,15 +7,21 @@ The expert's tensors (``expert.*`` of the MoSS state dict) are written with the 
 started from a LeRobot checkpoint, ``_groot_model.action_head.*``) + ``config.json`` with its
 ``action_head_cfg``; pi0 in LeRobot's layout (the language-model layout of the checkpoint it
 started from) + its PI0Config.  The result loads with ``--weights`` / ``weights=`` again, bit
-for bit.  Streams and the backbone are not part of a released expert and are not written.
+for bit.  Streams are not part of a released checkpoint and are not written; the backbone only
+where it is part of the released VLA (below).
 
-Hook for a whole VLA: when the policy's backbone has ``export_released(folder, state_dict)``
-(pi0's PaliGemma backbone: vision tower, projector, token embedding), it is called after the
-expert is written, so the folder holds the whole checkpoint.
+Hook for a whole VLA: when the policy's backbone class has ``export_released(tensors, layout)``
+(pi0's ``paligemma`` backbone: vision tower, projector, token embedding), it maps the run's
+``backbone.*`` tensors ({name: tensor}, prefix removed) to the released checkpoint's keys in the
+layout the expert is written in, and the expert's ``save_checkpoint(..., extra=...)`` writes them
+into the same files: one ``model.safetensors`` (or one set of shards) that the whole loader
+(``PI0.from_checkpoint`` + ``PaliGemmaBackbone(weights=...)``) reads back bit for bit.  The
+backbone is not rebuilt for this (its tokenizer and original checkpoint need not exist any more).
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 from pathlib import Path
 
@@ -28,7 +34,6 @@ def export_expert(run_or_model: str | os.PathLike, out: str | os.PathLike, max_s
     """A run dir / checkpoint dir / saved model -> the expert in its released layout in ``out``.
     -> ``out``.  Raises CheckpointError when the folder holds no moss checkpoint or its
     expert has no released layout."""
-    from moss_core.builder import build_from_config
     from moss_core.model_files import read_model_files
     from moss_core.registry import REGISTRY
 
@@ -57,10 +62,14 @@ def export_expert(run_or_model: str | os.PathLike, out: str | os.PathLike, max_s
         kwargs["prefix"] = layout["prefix"]
     if "layout" in layout:
         kwargs["layout"] = layout["layout"]
-    expert.save_checkpoint(out, **kwargs)
     backbone_cls = REGISTRY.get("backbones", model_cfg.backbone)
     if hasattr(backbone_cls, "export_released"):  # a whole VLA (pi0 + PaliGemma): its vision half too
-        model = build_from_config(model_cfg, expert)
-        model.load_state_dict(state, strict=False)
-        model.backbone.export_released(out, {k: v for k, v in state.items() if k.startswith("backbone.")})
+        if "extra" not in inspect.signature(expert.save_checkpoint).parameters:
+            raise CheckpointError(f"backbone '{model_cfg.backbone}' exports released tensors, but expert "
+                                  f"'{model_cfg.expert}' cannot write them beside its own (save_checkpoint has no extra=)")
+        own_backbone = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
+        if not own_backbone:
+            raise CheckpointError(f"{ck}: holds no backbone.* tensors to export for backbone '{model_cfg.backbone}'")
+        kwargs["extra"] = backbone_cls.export_released(own_backbone, layout)
+    expert.save_checkpoint(out, **kwargs)
     return out

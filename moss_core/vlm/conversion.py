@@ -47,6 +47,7 @@ LAYOUTS = {
                              "multi_modal_projector.": PG + "multi_modal_projector.",
                              "embed_tokens.": PG + "language_model.model.embed_tokens."},
 }
+DEFAULT_LAYOUT = "model_language_model"  # what transformers >= 4.52 writes (and pi0's expert loader's default)
 SO400M_WIDTH, SO400M_HEADS = 1152, 16
 
 
@@ -192,6 +193,13 @@ def load_into(backbone: torch.nn.Module, ckpt: Checkpoint) -> BackboneLoadReport
     return BackboneLoadReport(str(ckpt.path), layout, len(names))
 
 
-def backbone_tensors(backbone: torch.nn.Module, layout: str = "model_language_model") -> dict[str, torch.Tensor]:
+def backbone_tensors(backbone: torch.nn.Module, layout: str = DEFAULT_LAYOUT) -> dict[str, torch.Tensor]:
     """The backbone's parameters under their LeRobot pi0 keys (for writing a whole pi0 checkpoint)."""
-    return {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in backbone.named_parameters()}
+    return released_tensors(dict(backbone.named_parameters()), layout)
+
+
+def released_tensors(named: dict[str, torch.Tensor], layout: str = DEFAULT_LAYOUT) -> dict[str, torch.Tensor]:
+    """{backbone parameter name: tensor} (e.g. a MoSS state dict's ``backbone.*`` with the prefix
+    removed) -> {LeRobot pi0 key: tensor}, the inverse of ``load_into``'s mapping; a name with
+    no LeRobot key is a CheckpointError naming it."""
+    return {checkpoint_key(n, layout): t.detach().cpu().contiguous() for n, t in named.items()}

@@ -16,8 +16,18 @@ only; image tokens enter unscaled.  The language model itself is pi0's prefix me
 
 The SigLIP tower is ``transformers``' own ``SiglipVisionModel``; the module imports without
 ``transformers`` (the registry lists the backbone in a core install), building one needs the
-``[vlm]`` extra.  By default the backbone is frozen (``trainable=False``, LeRobot's
-``freeze_vision_encoder``): its parameters do not train and it runs without gradients.
+``[vlm]`` extra.
+
+Training.  The backbone declares its cameras as image inputs (``inputs()``), so ``moss train``
+with ``backbone = "paligemma"`` feeds it each window's camera frames at the current step t
+(``observation.images.<cam>``, [B, 3, h, w] in [0, 1]) and the task strings, and
+``MossPolicy.predict_action`` does the same with an observation's frames (uint8 [h, w, 3]).
+Whether it trains is the stage's ``freeze_backbone`` (the recipe runner sets
+``requires_grad``): frozen in stage 1 always (bit-identical, like the expert), and in stage 2
+frozen unless ``stage2.freeze_backbone = false`` (the paper fine-tunes the whole VLA; LeRobot
+keeps ``freeze_vision_encoder``).  The backbone runs with gradients exactly when one of its
+parameters requires them.  Outside the runner ``trainable`` sets that initial state (default
+False: frozen).  SigLIP has no dropout, so train / eval mode does not change h_t.
 """
 
 from __future__ import annotations
@@ -31,13 +41,14 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from moss_core.backbones import Backbone
+from moss_core.backbones import Backbone, BackboneInput
 from moss_core.vlm import conversion
 from moss_core.vlm.images import pi0_pixels
 from moss_core.vlm.requirements import require
 from moss_core.vlm.sizes import SIGLIP_SIZES, SiglipSize
 from moss_core.vlm.tokenizer import PI0_MAX_TOKENS, PromptTokenizer
 
+IMAGE_PREFIX = "observation.images."
 #: PaliGemma's vocabulary (Gemma's 256k SentencePiece pieces + 1024 location + 128 segmentation tokens)
 PALIGEMMA_VOCAB = 257_152
 
@@ -66,11 +77,16 @@ class PaliGemmaBackbone(Backbone):
                  ``SiglipSize`` (width, depth, mlp_dim, num_heads, patch_size, image_size).
     vocab_size   embedding rows (default PaliGemma's 257152, or the checkpoint's).
     max_tokens   L (pi0: 48).  cameras: names (``observation.images.<name>``), default the
-                 embodiment's.  trainable: False freezes the whole backbone.
+                 embodiment's (in ``moss train``: the dataset's, see ``configure``).
+    trainable    the initial ``requires_grad`` (False: frozen); in ``moss train`` the stage's
+                 ``freeze_backbone`` decides.
     """
 
     name = "paligemma"
     input_keys = ("task",)
+    #: with ``build_policy(weights=...)`` and no backbone ``weights`` option, the backbone's tensors
+    #: are read from the same (whole pi0) checkpoint as the expert's
+    reads_expert_checkpoint: bool = True
 
     def __init__(self, out_dim: int, state_dim: int, embodiment=None, tokenizer: str | os.PathLike | None = None,
                  weights: str | os.PathLike | None = None, size: str = "full", vision: dict[str, Any] | None = None,
@@ -107,6 +123,9 @@ class PaliGemmaBackbone(Backbone):
         self.multi_modal_projector = nn.Module()
         self.multi_modal_projector.linear = nn.Linear(vision_size.width, out_dim)
         self.embed_tokens = nn.Embedding(vocab_size or PALIGEMMA_VOCAB, out_dim)
+        sizes = {c.name: (c.height, c.width) for c in embodiment.cameras} if embodiment is not None else {}
+        side = vision_size.image_size
+        self.frame_sizes = {c: sizes.get(c, (side, side)) for c in self.cameras}  # any size is resized with padding
         self.tokenizer_path = None if tokenizer is None else Path(tokenizer)
         self._tokenizer: PromptTokenizer | None = None
         if tokenizer is not None:
@@ -118,6 +137,30 @@ class PaliGemmaBackbone(Backbone):
             self.weights_report = conversion.load_into(self, checkpoint)
         if not trainable:
             self.requires_grad_(False)
+
+    @classmethod
+    def configure(cls, features, embodiment, kwargs):
+        """Cameras, when not given: every ``observation.images.*`` the dataset stores (as LeRobot's
+        pi0 takes all its image features), the embodiment's cameras first in the embodiment's
+        order, then the others in the dataset's."""
+        out = dict(kwargs)
+        stored = [k[len(IMAGE_PREFIX):] for k, ft in features.items()
+                  if k.startswith(IMAGE_PREFIX) and ft.get("dtype") in ("image", "video")]
+        if "cameras" not in out and stored:
+            own = [c.name for c in embodiment.cameras if c.name in stored] if embodiment is not None else []
+            out["cameras"] = own + [c for c in stored if c not in own]
+        return out
+
+    def inputs(self) -> tuple[BackboneInput, ...]:
+        """One image input per camera (frame t, [B, 3, h, w] in [0, 1]); the task string is always fed."""
+        return tuple(BackboneInput(IMAGE_PREFIX + c, "image", (3, *self.frame_sizes[c])) for c in self.cameras)
+
+    @classmethod
+    def export_released(cls, tensors: dict[str, Tensor], layout: dict[str, str]) -> dict[str, Tensor]:
+        """The backbone's tensors ({parameter name: tensor}) under LeRobot pi0 keys, in the PaliGemma
+        layout of the expert's export (``layout["layout"]``, default transformers >= 4.52's), for
+        ``moss export`` to write into the same checkpoint files as the expert (pi0 whole)."""
+        return conversion.released_tensors(tensors, layout.get("layout", conversion.DEFAULT_LAYOUT))
 
     @classmethod
     def output_width(cls, weights: str | os.PathLike | None = None, **_: Any) -> int | None:
@@ -136,8 +179,13 @@ class PaliGemmaBackbone(Backbone):
         return math.sqrt(self.out_dim)
 
     def train(self, mode: bool = True) -> PaliGemmaBackbone:
-        # a frozen VLM stays in eval mode (SigLIP has no dropout, but keep the contract)
+        # a frozen VLM stays in eval mode (SigLIP has no dropout: h_t is the same in either mode)
         return super().train(mode and self.trainable)
+
+    @property
+    def trains(self) -> bool:
+        """True when any parameter requires a gradient (the runner's stage ``freeze_backbone`` decides)."""
+        return any(p.requires_grad for p in self.parameters())
 
     def embed_images(self, images: Tensor) -> Tensor:
         """Camera frames [B, 3, h, w] in [0, 1] -> image tokens [B, P, Dh] (unscaled)."""
@@ -158,7 +206,7 @@ class PaliGemmaBackbone(Backbone):
         return self._tokenizer(tasks, device)
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
-        with torch.set_grad_enabled(self.trainable and torch.is_grad_enabled()):
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.trains):
             return self._prefix(batch)
 
     def _prefix(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:

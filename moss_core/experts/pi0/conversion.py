@@ -284,17 +284,24 @@ def _config_json(config: PI0Config) -> dict[str, Any]:
 
 
 def save_pi0(parameters: dict[str, torch.Tensor], config: PI0Config, folder: str | os.PathLike, *,
-             layout: str = DEFAULT_LAYOUT, max_shard_bytes: int | None = None) -> Path:
+             layout: str = DEFAULT_LAYOUT, max_shard_bytes: int | None = None,
+             extra: dict[str, torch.Tensor] | None = None) -> Path:
     """Write an expert's parameters ({moss name: tensor}) in the LeRobot layout (+ config.json).
 
     One ``model.safetensors``, or with ``max_shard_bytes`` shards
     ``model-0000k-of-0000n.safetensors`` plus ``model.safetensors.index.json``; files are
     written atomically and stale shards removed (``moss_core.io.write_sharded``).  Only the
-    tensors moss uses are written (no vision tower / embeddings), so load -> save -> load is
-    bit-identical.  -> the folder.
+    expert's tensors are written, so load -> save -> load is bit-identical; ``extra`` adds
+    tensors already under their LeRobot keys to the same files (pi0 whole: the PaliGemma
+    backbone's vision tower, projector and token embedding, ``moss_core.vlm.conversion``).
+    A key in both is an error.  -> the folder.
     """
     folder = Path(folder)
     tensors = {checkpoint_key(n, layout): p.detach().cpu().contiguous() for n, p in parameters.items()}
+    clash = sorted(set(tensors) & set(extra or {}))
+    if clash:
+        raise CheckpointError(f"pi0 export: tensor {clash[0]} is written by both the expert and the backbone")
+    tensors.update({k: v.detach().cpu().contiguous() for k, v in (extra or {}).items()})
     write_sharded({key: tensors[key] for key in sorted(tensors)}, folder, max_shard_bytes)
     atomic_write_json(folder / "config.json", _config_json(config))
     return folder

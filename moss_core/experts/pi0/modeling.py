@@ -255,10 +255,12 @@ class PI0(ActionExpert):
         return expert.eval(), report
 
     def save_checkpoint(self, folder, *, layout: str = conversion.DEFAULT_LAYOUT,
-                        max_shard_bytes: int | None = None):
-        """Write the LeRobot layout (``conversion.save_pi0``) -> the folder."""
+                        max_shard_bytes: int | None = None, extra: dict[str, Tensor] | None = None):
+        """Write the LeRobot layout (``conversion.save_pi0``; ``extra``: more tensors under their
+        LeRobot keys in the same files, e.g. the PaliGemma backbone's) -> the folder."""
         parameters = dict(self.named_parameters())
-        return conversion.save_pi0(parameters, self.config, folder, layout=layout, max_shard_bytes=max_shard_bytes)
+        return conversion.save_pi0(parameters, self.config, folder, layout=layout, max_shard_bytes=max_shard_bytes,
+                                   extra=extra)
 
     def mirror(self, dim: int, width: int | None = None) -> PI0Stream:
         """A stream for ``dim`` channels with the action expert's Gemma config; ``width`` narrows
