@@ -707,15 +707,18 @@ def _check_episode_bounds(root: Path, episodes: list[dict[str, Any]], index: np.
 class LeRobotDataset:
     """A LeRobot v3.0 dataset in memory: numeric features as numpy, images decoded on demand.
 
-    ``keys`` limits what is loaded (default: every feature).  Attributes:
+    ``keys`` limits what is loaded (default: every feature); ``mapped`` names keys (among them)
+    that are memory-mapped instead of loaded (``moss_core.data.mapped``: large per-frame
+    columns such as cached VLM features; never read into memory whole).  Attributes:
         features  {key: {dtype, shape, names}} from info.json (default columns excluded)
-        arrays    {key: np.ndarray [N, *shape]} numeric features of all frames
+        arrays    {key: np.ndarray [N, *shape]} numeric features of all frames (not the mapped ones)
+        mapped    {key: MappedColumn}, indexed like an array: mapped[key][rows] -> [len(rows), *shape]
         episode_index, frame_index, task_index  [N] int64
         episodes  list of per-episode dicts (episode_index, length, from/to, tasks, meta columns)
         tasks     list[str] by task_index;  stats {key: {mean, std, min, max, count}}
     """
 
-    def __init__(self, root: str | Path, keys: list[str] | None = None):
+    def __init__(self, root: str | Path, keys: list[str] | None = None, mapped: list[str] | tuple[str, ...] = ()):
         self.root = Path(root)
         info_path = self.root / "meta/info.json"
         if not info_path.exists():
@@ -736,6 +739,9 @@ class LeRobotDataset:
             load = list(keys)
         else:
             load = list(self.features)
+        outside = [k for k in mapped if k not in load]
+        if outside:
+            raise DatasetError(f"{self.root}: mapped feature {outside[0]!r} is not among the loaded keys")
         for k in load:
             if self.features[k]["dtype"] == "video":
                 raise DatasetError(
@@ -756,8 +762,9 @@ class LeRobotDataset:
         # data files referenced by those episodes
         files = sorted({(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0))) for r in ep_rows})
         template = self.info.get("data_path", DATA_PATH)
-        columns = [k for k in load] + ["index", "episode_index", "frame_index", "task_index"]
+        columns = [k for k in load if k not in mapped] + ["index", "episode_index", "frame_index", "task_index"]
         tables = []
+        paths = []
         for c, f in files:
             path = self.root / template.format(chunk_index=c, file_index=f, episode_chunk=c, episode_index=f)
             if not path.exists():
@@ -767,10 +774,11 @@ class LeRobotDataset:
             except (pa.ArrowException, OSError) as exc:
                 raise DatasetError(f"{self.root}: {path.relative_to(self.root)} is corrupt or unreadable "
                                    f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
-            absent = [k for k in columns if k not in schema_names]
+            absent = [k for k in columns + list(mapped) if k not in schema_names]
             if absent:
                 raise DatasetError(f"{path.relative_to(self.root)}: column {absent[0]!r} declared in info.json is missing")
             tables.append(read_parquet(path, self.root, columns=columns))
+            paths.append(path)
         table = pa.concat_tables(tables) if tables else None
         n_total = int(self.info["total_frames"])
         if table is not None:
@@ -794,9 +802,15 @@ class LeRobotDataset:
         self.task_index = empty if table is None else table.column("task_index").to_numpy().astype(np.int64)
         self.arrays: dict[str, np.ndarray] = {}
         self._images: dict[str, pa.ChunkedArray] = {}
+        self.mapped: dict[str, Any] = {}
+        if mapped and table is not None:
+            from moss_core.data.mapped import MappedColumn
+
+            for k in mapped:
+                self.mapped[k] = MappedColumn(self.root, k, self.features[k], paths, self.num_frames)
         for k in load:
             ft = self.features[k]
-            if table is None:
+            if table is None or k in self.mapped:
                 continue
             if ft["dtype"] == "image":
                 self._images[k] = table.column(k)
@@ -820,6 +834,15 @@ class LeRobotDataset:
     def episode_bounds(self) -> np.ndarray:
         """[E, 2] int64 (dataset_from_index, dataset_to_index) per episode, in episode order."""
         return np.array([[e["dataset_from_index"], e["dataset_to_index"]] for e in self.episodes], dtype=np.int64).reshape(-1, 2)
+
+    def frames(self, key: str, rows: np.ndarray) -> np.ndarray:
+        """Numeric feature ``key`` at dataset rows ``rows`` [B] -> [B, *shape], loaded or memory-mapped."""
+        if key in self.mapped:
+            return self.mapped[key][rows]
+        if key not in self.arrays:
+            raise DatasetError(f"no numeric feature '{key}' loaded; loaded: "
+                               f"{', '.join(sorted([*self.arrays, *self.mapped])) or '(none)'}")
+        return self.arrays[key][rows]
 
     def image(self, key: str, index: int) -> np.ndarray:
         """Frame ``index`` of image feature ``key`` -> uint8 [h, w, c]."""

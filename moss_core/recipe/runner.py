@@ -104,7 +104,8 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     images = [i.key for i in present if i.kind == "image"]
     frame_keys = [i.key for i in present if i.kind == "raw"]
     need += [i.key for i in present if i.required]
-    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need])
+    # raw per-frame inputs (cached VLM features) are memory-mapped, never loaded whole
+    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need], mapped=frame_keys)
     check_finite(ds, need)
     if len(ds) == 0:
         raise DatasetError(f"dataset {root} has no frames")
@@ -172,7 +173,7 @@ def make_batch(prep: Prepared, step: int, ctx: dist_.DistContext) -> dict[str, A
     idx = batch_indices(r.seed, step, len(prep.dataset), r.batch_size, ctx.rank, ctx.world)
     raw = prep.windows.batch(idx)
     for k in prep.frame_keys:
-        raw[k] = torch.from_numpy(prep.dataset.arrays[k][idx])
+        raw[k] = torch.from_numpy(prep.dataset.frames(k, idx))
     if r.modality_dropout > 0:
         keep = dropout_mask(r.seed, step, ctx.rank, len(idx), list(prep.model.config.modalities), r.modality_dropout)
         for m, present in keep.items():

@@ -1,0 +1,156 @@
+"""Per-frame columns read through memory maps, not held in memory (cached VLM features).
+
+``observation.vlm_features`` (``moss features``: fp16 [S, Dh] per frame, ~3 MB a frame for pi0
+at full size) does not fit in memory for a real dataset, and parquet cannot hand out single
+rows: it decodes whole pages.  ``MappedColumn`` converts each data file's column once into an
+uncompressed ``.npy`` (rows in the file's order), streaming ``batch_rows`` rows at a time, and
+afterwards reads rows through ``np.load(mmap_mode="r")``: the process keeps no copy of the
+column, only the maps; the OS pages in the rows a batch asks for.
+
+    cache   DATASET/.moss-cache/<data file stem>.<key>.<digest>.npy   (or $MOSS_CACHE_DIR/<dataset hash>/)
+    digest  sha256 of (data file path in the dataset, size, mtime_ns, parquet footer, key, dtype, shape)
+
+A data file rewritten (``moss features --replace``, a dataset copied over) gets a new digest and
+a new cache file; the stale one for the same file and key is removed when the new one is made.
+Cache files are written through ``moss_core.io.atomic_path`` (a killed conversion leaves no
+half file).  Values are checked finite while converting: a NaN/inf is a DatasetError naming the
+column and the dataset row.
+
+Only the dataset rows info.json commits are addressed (a frame past ``total_frames`` in a file
+belongs to an interrupted write and is never returned).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from moss_core.data.lerobot import DatasetError, column_to_numpy
+from moss_core.io import atomic_path
+
+CACHE_DIR = ".moss-cache"
+CACHE_ENV = "MOSS_CACHE_DIR"
+#: bytes of decoded rows held at once while converting a data file
+BUILD_BYTES = 64 << 20
+
+
+def cache_folder(root: Path) -> Path:
+    """Where a dataset's mapped columns live: ``$MOSS_CACHE_DIR/<hash of the dataset path>`` if set, else in it."""
+    base = os.environ.get(CACHE_ENV)
+    if base:
+        return Path(base) / hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16]
+    return root / CACHE_DIR
+
+
+def _footer(path: Path) -> bytes:
+    """The parquet footer (schema, row groups, column statistics): changes with the content."""
+    with open(path, "rb") as fh:
+        fh.seek(-8, os.SEEK_END)
+        length = int.from_bytes(fh.read(4), "little")
+        fh.seek(-8 - length, os.SEEK_END)
+        return fh.read(length)
+
+
+class MappedColumn:
+    """One numeric feature of every committed frame, memory-mapped per data file.
+
+    column[rows] -> np.ndarray [len(rows), *shape] (a copy of just those rows); len(column) = N.
+    ``maps`` are the per-file ``np.memmap`` arrays [n_file, *shape]; ``largest_batch_rows`` is the
+    most rows decoded at once while converting (bounded by ``batch_rows``).
+    """
+
+    def __init__(self, root: Path, key: str, feature: Mapping[str, Any], files: list[Path], num_frames: int,
+                 batch_rows: int | None = None):
+        self.root, self.key = Path(root), key
+        self.shape = tuple(int(n) for n in feature["shape"])
+        dtype = feature["dtype"]
+        if dtype in ("image", "video", "string"):
+            raise DatasetError(f"feature '{key}' is {dtype}; only numeric features can be memory-mapped")
+        self.dtype = np.dtype(dtype)
+        row_bytes = max(1, int(np.prod(self.shape)) * self.dtype.itemsize)
+        self.batch_rows = batch_rows or max(1, BUILD_BYTES // row_bytes)
+        self.largest_batch_rows = 0
+        self.num_frames = num_frames
+        self.maps: list[np.memmap] = []
+        self._file = np.full(num_frames, -1, np.int32)  # dataset row -> file number
+        self._pos = np.zeros(num_frames, np.int64)  # dataset row -> row in that file
+        for i, path in enumerate(files):
+            index = pq.read_table(path, columns=["index"]).column("index").to_numpy()
+            self.maps.append(self._map(path, index))
+            keep = index < num_frames  # past total_frames: an interrupted write's frames
+            self._file[index[keep]] = i
+            self._pos[index[keep]] = np.flatnonzero(keep)
+        if (self._file < 0).any():
+            row = int(np.flatnonzero(self._file < 0)[0])
+            raise DatasetError(f"{self.root}: no data file holds dataset row {row} of '{key}'")
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.asarray(rows, dtype=np.int64)
+        flat = rows.reshape(-1)
+        out = np.empty((len(flat), *self.shape), self.dtype)
+        files = self._file[flat]
+        for i in np.unique(files):
+            sel = np.flatnonzero(files == i)
+            out[sel] = self.maps[int(i)][self._pos[flat[sel]]]
+        return out.reshape(*rows.shape, *self.shape)
+
+    # -- the cache ---------------------------------------------------------------------------
+    def _cache_path(self, path: Path) -> Path:
+        st = path.stat()
+        digest = hashlib.sha256()
+        for part in (str(path.relative_to(self.root)), st.st_size, st.st_mtime_ns, self.key, self.dtype.str,
+                     self.shape):
+            digest.update(repr(part).encode())
+        digest.update(_footer(path))
+        return cache_folder(self.root) / f"{path.stem}.{path.parent.name}.{self.key}.{digest.hexdigest()[:20]}.npy"
+
+    def _map(self, path: Path, index: np.ndarray) -> np.memmap:
+        target = self._cache_path(path)
+        rows = len(index)
+        if not target.exists():
+            self._convert(path, target, rows, index)
+        mapped = np.load(target, mmap_mode="r")
+        if mapped.shape != (rows, *self.shape) or mapped.dtype != self.dtype:
+            raise DatasetError(f"{target}: cached '{self.key}' is {mapped.dtype} {list(mapped.shape)}, the data file "
+                               f"holds {self.dtype} {[rows, *self.shape]}; delete the file to rebuild it")
+        return mapped
+
+    def _convert(self, path: Path, target: Path, rows: int, index: np.ndarray) -> None:
+        """Stream the parquet column into an uncompressed .npy, ``batch_rows`` rows at a time."""
+        try:
+            source = pq.ParquetFile(path)
+        except (pa.ArrowException, OSError) as exc:
+            raise DatasetError(f"{self.root}: {path.relative_to(self.root)} is corrupt or unreadable "
+                               f"({type(exc).__name__})") from None
+        with atomic_path(target) as tmp:
+            out = np.lib.format.open_memmap(tmp, mode="w+", dtype=self.dtype, shape=(rows, *self.shape))
+            at = 0
+            for batch in source.iter_batches(batch_size=self.batch_rows, columns=[self.key]):
+                n = batch.num_rows
+                self.largest_batch_rows = max(self.largest_batch_rows, n)
+                values = column_to_numpy(batch.column(0), list(self.shape), key=self.key)
+                if np.issubdtype(self.dtype, np.floating):
+                    bad = ~np.isfinite(values.reshape(n, -1)).all(axis=1)
+                    if bad.any():
+                        row = int(index[at + int(np.flatnonzero(bad)[0])])
+                        raise DatasetError(f"non-finite value (NaN/inf) in '{self.key}' at dataset row {row} "
+                                           f"({path.relative_to(self.root)})")
+                out[at:at + n] = values
+                at += n
+            out.flush()
+            del out
+            if at != rows:
+                raise DatasetError(f"{path.relative_to(self.root)}: '{self.key}' holds {at} rows, 'index' {rows}")
+        same = target.name.rsplit(".", 2)[0]  # <stem>.<chunk>.<key>: the same file and key, another digest
+        for old in target.parent.glob("*.npy"):
+            if old != target and old.name.rsplit(".", 2)[0] == same:
+                old.unlink(missing_ok=True)
