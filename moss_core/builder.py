@@ -90,15 +90,23 @@ def _is_path(embodiment) -> bool:
     return isinstance(embodiment, Path) or (isinstance(embodiment, str) and (embodiment.endswith(".toml") or "/" in embodiment))
 
 
-def build_from_config(config: MossConfig, expert: ActionExpert | None = None) -> MossModel:
-    """Rebuild a model from its config; ``expert`` is a ready expert (e.g. loaded from a checkpoint)."""
+def build_from_config(config: MossConfig, expert: ActionExpert | None = None,
+                      own_tensors: bool = False) -> MossModel:
+    """Rebuild a model from its config; ``expert`` is a ready expert (e.g. loaded from a checkpoint).
+
+    own_tensors: the caller loads the model's own saved tensors next (``model_files``), so a
+    backbone need not read the released checkpoint its options name (``rebuild_options``:
+    e.g. the ``paligemma`` backbone drops ``weights`` when its sizes are recorded)."""
     expert_cls = REGISTRY.get("experts", config.expert)
     if expert is None:
         expert = expert_cls.from_size(config.size, **config.expert_overrides)
     backbone_cls = REGISTRY.get("backbones", config.backbone)
+    kwargs = dict(config.backbone_kwargs)
+    if own_tensors and hasattr(backbone_cls, "rebuild_options"):
+        kwargs = backbone_cls.rebuild_options(kwargs)
     backbone = backbone_cls(
         out_dim=expert.config.cond_dim, state_dim=config.state_dim,
-        embodiment=resolve_embodiment(config.embodiment), **config.backbone_kwargs,
+        embodiment=resolve_embodiment(config.embodiment), **kwargs,
     )
     specs = {m: REGISTRY.get("modalities", m) for m in config.modalities}
     return MossModel(config, expert, backbone, specs)
@@ -156,6 +164,9 @@ def build_policy(
         if getattr(backbone_cls, "reads_expert_checkpoint", False) and "weights" not in (backbone_kwargs or {}):
             # a whole VLA checkpoint (pi0 + PaliGemma): the backbone's half comes from the same files
             backbone_kwargs = {**(backbone_kwargs or {}), "weights": source["path"]}
+    backbone_cls = REGISTRY.get("backbones", backbone)
+    if hasattr(backbone_cls, "settled_options"):  # sizes a released checkpoint fixes, recorded in the config
+        backbone_kwargs = backbone_cls.settled_options(dict(backbone_kwargs or {}))
     config = make_config(
         embodiment, modalities, expert, size, backbone, variant, future_prediction, shared_tau,
         backbone_kwargs, expert_overrides, fused_streams, silent_start, stream_width,

@@ -87,7 +87,7 @@ def read_model_files(path: str | Path, map_location: str = "cpu") -> ModelFiles:
 def load_model_files(files: ModelFiles, fused_streams: bool | None = None) -> MossModel:
     """Rebuild the model of ``files`` from its config and load every tensor (strict).
     ``fused_streams`` overrides the saved path choice (None keeps it; the weights are the same)."""
-    model = build_from_config(files.model_config)
+    model = build_from_config(files.model_config, own_tensors=True)  # every tensor comes from the file
     if fused_streams is not None:
         model.use_fused_streams(fused_streams)
     missing, unexpected = model.load_state_dict(files.state, strict=False)

@@ -9,6 +9,8 @@ are parameters here: hence F811 off for this file)."""
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,13 +146,19 @@ def test_train_with_paligemma_feeds_frames_and_keeps_stage1_frozen(checkpoint, t
     from moss_core.policy import MossPolicy
 
     weights, folder = checkpoint
+    source = Path(shutil.copytree(folder, tmp_path / "released"))  # removed after training, below
     out = tmp_path / "run"
-    res = CliRunner().invoke(app, train_args(camera_dataset, out, folder, tokenizer_model,
+    res = CliRunner().invoke(app, train_args(camera_dataset, out, source, tokenizer_model,
                                              "stage1.steps=2", "stage2.steps=2"))
     assert res.exit_code == 0, res.output
     run = json.loads((out / "run.json").read_text())
     assert run["model"]["backbone"] == "paligemma"
-    assert run["model"]["backbone_kwargs"]["cameras"] == list(CAMERAS)  # from the dataset's image features
+    kwargs = run["model"]["backbone_kwargs"]
+    assert kwargs["cameras"] == list(CAMERAS)  # from the dataset's image features
+    assert kwargs["weights"] == str(source.resolve())  # the backbone's half came from the same checkpoint
+    assert {k: kwargs["vision"][k] for k in VISION} == VISION and kwargs["vocab_size"] == weights[
+        conversion.checkpoint_key("embed_tokens.weight", "model_language_model")].shape[0]  # sizes recorded
+    shutil.rmtree(source)  # the trained run no longer needs the released checkpoint: it holds every tensor
     assert run["recipe"]["stage2"]["freeze_backbone"] is False  # sim_pi0_small fine-tunes the backbone in stage 2
 
     reference = load_whole(folder, tokenizer_model, ("tactile", "torque"))

@@ -163,6 +163,28 @@ class PaliGemmaBackbone(Backbone):
         return conversion.released_tensors(tensors, layout.get("layout", conversion.DEFAULT_LAYOUT))
 
     @classmethod
+    def settled_options(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
+        """With ``weights``: the options plus what the checkpoint's shapes fix (``vision`` in full,
+        ``vocab_size``), so the model config alone rebuilds the backbone's shapes (``rebuild_options``)."""
+        if kwargs.get("weights") is None:
+            return kwargs
+        size = kwargs.get("size", "full")
+        if size not in SIGLIP_SIZES:
+            raise ValueError(f"paligemma backbone size '{size}' is not one of {', '.join(SIGLIP_SIZES)}")
+        vision, vocab, _ = conversion.infer_sizes(conversion.open_checkpoint(kwargs["weights"]), SIGLIP_SIZES[size],
+                                                  dict(kwargs.get("vision") or {}))
+        return {**kwargs, "vision": dataclasses.asdict(vision), "vocab_size": vocab}
+
+    @classmethod
+    def rebuild_options(cls, kwargs: dict[str, Any]) -> dict[str, Any]:
+        """Options to rebuild a saved backbone that then receives its own tensors: ``weights`` dropped
+        when the config records the sizes it fixed (a run from before they were recorded keeps it)."""
+        fields = {f.name for f in dataclasses.fields(SiglipSize)}
+        if "vocab_size" in kwargs and fields <= set(kwargs.get("vision") or {}):
+            return {k: v for k, v in kwargs.items() if k != "weights"}
+        return dict(kwargs)
+
+    @classmethod
     def output_width(cls, weights: str | os.PathLike | None = None, **_: Any) -> int | None:
         """Dh a checkpoint's embedding table fixes (None without ``weights``)."""
         if weights is None:
