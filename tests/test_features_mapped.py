@@ -1,10 +1,12 @@
-"""Cached VLM features are memory-mapped by the training reader, never held in memory whole
-(issue 14 item 3): the reader keeps per-file maps and an index, converts a data file once,
-a batch of rows at a time, and hands out exactly the stored rows; they get no normalisation."""
+"""Cached VLM features (and camera frames) are memory-mapped by the training reader, never held
+in memory whole (issue 14 item 3): the reader keeps per-file maps and an index, converts a data
+file once, a batch of rows at a time, and hands out exactly the stored rows; features get no
+normalisation."""
 
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import torch
 
@@ -102,3 +104,20 @@ def test_training_batches_read_the_mapped_features_unnormalised(featured):
         idx = batch_indices(recipe.seed, step, len(eager), recipe.batch_size)
         assert torch.equal(batch[FEATURES_KEY], torch.from_numpy(eager.arrays[FEATURES_KEY][idx]))
         assert torch.equal(batch[MASK_KEY], torch.from_numpy(eager.arrays[MASK_KEY][idx]))
+
+
+def test_camera_frames_are_mapped_zero_copy(featured, monkeypatch):
+    key = "observation.images.agentview"
+    monkeypatch.setattr(mapped.MappedImages, "default_batch_rows", lambda self: 4)
+    LeRobotDataset(featured, keys=[key], mapped=[key])  # converts the PNG column once
+    start = pa.total_allocated_bytes()
+    eager = LeRobotDataset(featured, keys=[key])  # the old way: every PNG in arrow memory
+    held = pa.total_allocated_bytes() - start
+    start = pa.total_allocated_bytes()
+    ds = LeRobotDataset(featured, keys=[key], mapped=[key])
+    assert pa.total_allocated_bytes() - start < held // 10  # the mapped frames are the OS's pages
+    assert key in ds.mapped and key not in ds._images
+    col = ds.mapped[key]
+    assert 0 < col.batch_rows == 4 and all(len(m) for m in col.maps)
+    for i in (0, 7, 14):  # rows in both data files
+        assert np.array_equal(ds.image(key, i), eager.image(key, i))

@@ -217,6 +217,7 @@ def test_windows_carry_the_frames_of_the_current_step_only(checkpoint, tokenizer
     args = train_args(camera_dataset, "unused", folder, tokenizer_model)
     prep = prepare(load_recipe("sim_pi0_small", args[7:]), camera_dataset)  # the overrides after -q
     assert sorted(prep.windows.images) == sorted(IMAGES)
+    assert all(k in prep.dataset.mapped for k in IMAGES)  # camera frames memory-mapped, not loaded
     batch = make_batch(prep, 3, distributed.DistContext())
     idx = batch_indices(prep.recipe.seed, 3, len(prep.dataset), prep.recipe.batch_size)
     ds = LeRobotDataset(camera_dataset)

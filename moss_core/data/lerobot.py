@@ -709,10 +709,10 @@ class LeRobotDataset:
 
     ``keys`` limits what is loaded (default: every feature); ``mapped`` names keys (among them)
     that are memory-mapped instead of loaded (``moss_core.data.mapped``: large per-frame
-    columns such as cached VLM features; never read into memory whole).  Attributes:
+    columns such as cached VLM features or camera frames; never read into memory whole).  Attributes:
         features  {key: {dtype, shape, names}} from info.json (default columns excluded)
         arrays    {key: np.ndarray [N, *shape]} numeric features of all frames (not the mapped ones)
-        mapped    {key: MappedColumn}, indexed like an array: mapped[key][rows] -> [len(rows), *shape]
+        mapped    {key: MappedColumn | MappedImages}: ``frames(key, rows)`` / ``image(key, i)`` read them
         episode_index, frame_index, task_index  [N] int64
         episodes  list of per-episode dicts (episode_index, length, from/to, tasks, meta columns)
         tasks     list[str] by task_index;  stats {key: {mean, std, min, max, count}}
@@ -804,10 +804,10 @@ class LeRobotDataset:
         self._images: dict[str, pa.ChunkedArray] = {}
         self.mapped: dict[str, Any] = {}
         if mapped and table is not None:
-            from moss_core.data.mapped import MappedColumn
+            from moss_core.data.mapped import map_feature
 
             for k in mapped:
-                self.mapped[k] = MappedColumn(self.root, k, self.features[k], paths, self.num_frames)
+                self.mapped[k] = map_feature(self.root, k, self.features[k], paths, self.num_frames)
         for k in load:
             ft = self.features[k]
             if table is None or k in self.mapped:
@@ -837,7 +837,7 @@ class LeRobotDataset:
 
     def frames(self, key: str, rows: np.ndarray) -> np.ndarray:
         """Numeric feature ``key`` at dataset rows ``rows`` [B] -> [B, *shape], loaded or memory-mapped."""
-        if key in self.mapped:
+        if key in self.mapped and self.features[key]["dtype"] != "image":
             return self.mapped[key][rows]
         if key not in self.arrays:
             raise DatasetError(f"no numeric feature '{key}' loaded; loaded: "
@@ -846,6 +846,8 @@ class LeRobotDataset:
 
     def image(self, key: str, index: int) -> np.ndarray:
         """Frame ``index`` of image feature ``key`` -> uint8 [h, w, c]."""
+        if key in self.mapped:
+            return self.mapped[key].image(int(index))
         if key not in self._images:
             raise DatasetError(f"no image feature '{key}' loaded; loaded images: {', '.join(sorted(self._images)) or '(none)'}")
         return _decode_image(self._images[key][int(index)].as_py(), self.root)

@@ -104,8 +104,9 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     images = [i.key for i in present if i.kind == "image"]
     frame_keys = [i.key for i in present if i.kind == "raw"]
     need += [i.key for i in present if i.required]
-    # raw per-frame inputs (cached VLM features) are memory-mapped, never loaded whole
-    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys if k not in need], mapped=frame_keys)
+    # raw per-frame inputs (cached VLM features) and camera frames are memory-mapped, never loaded whole
+    ds = LeRobotDataset(root, keys=need + [k for k in frame_keys + images if k not in need],
+                        mapped=frame_keys + images)
     check_finite(ds, need)
     if len(ds) == 0:
         raise DatasetError(f"dataset {root} has no frames")
