@@ -240,3 +240,13 @@ def test_stage2_keeps_the_backbone_frozen_unless_the_recipe_says(checkpoint, tok
     released = released_parts(weights, load_whole(folder, tokenizer_model, ("tactile", "torque")))
     assert all(torch.equal(final[k], v) for k, v in released.items() if k.startswith("backbone."))
     assert any(not torch.equal(final[k], v) for k, v in released.items() if k.startswith("expert."))
+
+
+def test_training_without_a_tokenizer_is_refused_before_the_run_starts(checkpoint, camera_dataset, tmp_path):
+    _, folder = checkpoint
+    out = tmp_path / "none"
+    res = CliRunner().invoke(app, ["train", "sim_pi0_small", "--data", str(camera_dataset), "--out", str(out), "-q",
+                                   "backbone=paligemma", f"weights={folder}",
+                                   f'backbone_kwargs={{vision = {{num_heads = {VISION["num_heads"]}}}}}'])
+    assert res.exit_code == 2 and "paligemma backbone needs its tokenizer to train" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and not out.exists()

@@ -142,8 +142,12 @@ class PaliGemmaBackbone(Backbone):
     def configure(cls, features, embodiment, kwargs):
         """Cameras, when not given: every ``observation.images.*`` the dataset stores (as LeRobot's
         pi0 takes all its image features), the embodiment's cameras first in the embodiment's
-        order, then the others in the dataset's."""
+        order, then the others in the dataset's.  Training needs the prompt tokenizer: without a
+        ``tokenizer`` option this refuses before anything is written."""
         out = dict(kwargs)
+        if out.get("tokenizer") is None:
+            raise ValueError('paligemma backbone needs its tokenizer to train: set backbone_kwargs={"tokenizer": '
+                             '"PATH/tokenizer.model"} (PaliGemma\'s SentencePiece model)')
         stored = [k[len(IMAGE_PREFIX):] for k, ft in features.items()
                   if k.startswith(IMAGE_PREFIX) and ft.get("dtype") in ("image", "video")]
         if "cameras" not in out and stored:
