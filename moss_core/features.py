@@ -28,12 +28,8 @@ import pyarrow as pa
 import torch
 
 from moss_core.data.columns import add_frame_columns
-from moss_core.data.lerobot import (
-    DatasetError,
-    LeRobotDataset,
-    _decode_image,
-    column_to_numpy,
-)
+from moss_core.data.cells import DatasetError, column_to_numpy, decode_image
+from moss_core.data.lerobot import LeRobotDataset
 
 FEATURES_KEY = "observation.vlm_features"
 MASK_KEY = "observation.vlm_mask"
@@ -103,7 +99,7 @@ def frame_batch(batch: pa.RecordBatch, dataset: LeRobotDataset, device) -> dict[
         if ft is None:
             continue
         if ft["dtype"] == "image":
-            frames = np.stack([_decode_image(cell, dataset.root) for cell in batch.column(name).to_pylist()])
+            frames = np.stack([decode_image(cell, dataset.root) for cell in batch.column(name).to_pylist()])
             out[name] = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div(255.0).to(device)
         else:
             values = column_to_numpy(batch.column(name), list(ft["shape"]), key=name)

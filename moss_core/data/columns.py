@@ -28,15 +28,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from moss_core.data.lerobot import (
-    DATA_PATH,
-    DatasetError,
-    LeRobotDataset,
-    WriterLock,
-    _arrow_type,
-    _fixed_list_array,
-    _normalise_features,
-)
+from moss_core.data.cells import DatasetError, arrow_type, fixed_list_array
+from moss_core.data.lerobot import DATA_PATH, LeRobotDataset, WriterLock, normalise_features
 from moss_core.io import atomic_path, atomic_write_json
 
 STAMPS = "moss_derived"  # info.json: {feature key: stamp}
@@ -74,7 +67,7 @@ def add_frame_columns(root: str | Path, features: Mapping[str, Mapping[str, Any]
     -> {"files": rewritten, "skipped": already done, "frames": computed}.
     """
     root = Path(root)
-    feats = _normalise_features(features)
+    feats = normalise_features(features)
     LeRobotDataset(root, keys=[])  # a dataset at all, before a lock file is made in the folder
     with writer_lock(root):
         return _add_locked(root, feats, stamp, compute, read, batch_size, replace, advance)
@@ -131,7 +124,7 @@ def _rewrite(path: Path, feats: dict[str, dict[str, Any]], stamp: dict[str, Any]
         raise DatasetError(f"{path}: column '{missing[0]}' is not stored in this data file")
     stamps = {k: v for k, v in _file_stamps(path).items() if k not in feats} | {k: stamp for k in feats}
     metadata = dict(source.schema_arrow.metadata or {}) | {FILE_STAMP: json.dumps(stamps).encode()}
-    schema = pa.schema(kept + [pa.field(k, _arrow_type(ft)) for k, ft in feats.items()], metadata=metadata)
+    schema = pa.schema(kept + [pa.field(k, arrow_type(ft)) for k, ft in feats.items()], metadata=metadata)
     with atomic_path(path) as tmp:
         writer = pq.ParquetWriter(tmp, schema)
         try:
@@ -156,7 +149,7 @@ def _column(key: str, ft: Mapping[str, Any], values: np.ndarray, n: int) -> pa.A
     values = values.astype(np.dtype(ft["dtype"]), copy=False)
     if np.issubdtype(values.dtype, np.floating) and not np.isfinite(values).all():
         raise DatasetError(f"derived feature '{key}' has non-finite values as {ft['dtype']} (overflow?)")
-    return _fixed_list_array(values, shape)
+    return fixed_list_array(values, shape)
 
 
 def _commit(root: Path, info_then: dict[str, Any], feats: dict[str, dict[str, Any]], stamp: dict[str, Any]) -> None:

@@ -41,7 +41,6 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
-import io
 import json
 import math
 import os
@@ -52,9 +51,16 @@ from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from moss_core.data.cells import (
+    DatasetError,
+    arrow_type,
+    column_to_numpy,
+    decode_image,
+    encode_png,
+    fixed_list_array,
+)
 from moss_core.io import atomic_path, atomic_write_bytes
 
 CODEBASE_VERSION = "v3.0"
@@ -77,13 +83,6 @@ LOCK_FILE = ".moss-writer.lock"
 STATS_DIGEST = "moss_stats_sha256"  # info.json key: digest of the meta/stats.json it commits
 
 
-class DatasetError(ValueError):
-    """A dataset that is missing, malformed or disagrees with what was asked; names the key."""
-
-
-# ---------------------------------------------------------------------------------------------
-# small helpers
-# ---------------------------------------------------------------------------------------------
 def _json_bytes(obj: Any) -> bytes:
     return (json.dumps(obj, indent=2) + "\n").encode()
 
@@ -167,7 +166,7 @@ def _episode_rows(root: Path) -> list[tuple[Path, list[dict[str, Any]]]]:
     return out
 
 
-def _normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+def normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """Check dtype/shape of every user feature; returns {key: {dtype, shape(list), names}}."""
     out: dict[str, dict[str, Any]] = {}
     for key, ft in features.items():
@@ -189,88 +188,6 @@ def _normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, 
             raise DatasetError(f"feature '{key}': image shape must be [height, width, channels], got {shape}")
         out[key] = {"dtype": dtype, "shape": shape, "names": ft.get("names")}
     return out
-
-
-def _arrow_type(ft: Mapping[str, Any]) -> pa.DataType:
-    if ft["dtype"] == "image":
-        return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    t = pa.from_numpy_dtype(np.dtype(ft["dtype"]))
-    shape = list(ft["shape"])
-    if shape == [1]:
-        return t
-    for s in reversed(shape):
-        t = pa.list_(t, s)
-    return t
-
-
-def _fixed_list_array(values: np.ndarray, shape: list[int]) -> pa.Array:
-    """values [N, *shape] -> nested fixed-size-list array of length N (scalar column for [1])."""
-    n = values.shape[0]
-    if list(shape) == [1]:
-        return pa.array(values.reshape(n))
-    arr: pa.Array = pa.array(values.reshape(-1))
-    for s in reversed(shape):
-        arr = pa.FixedSizeListArray.from_arrays(arr, s)
-    return arr
-
-
-def _encode_png(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    if img.dtype != np.uint8:
-        raise DatasetError(f"image frames must be uint8 [h, w, c], got {img.dtype}")
-    buf = io.BytesIO()
-    Image.fromarray(img[..., 0] if img.shape[-1] == 1 else img).save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
-
-
-def _decode_image(cell: Mapping[str, Any] | None, root: Path) -> np.ndarray:
-    from PIL import Image
-
-    if cell is None:
-        raise DatasetError("image cell is null")
-    data = cell.get("bytes")
-    if data is None:
-        path = cell.get("path")
-        if not path:
-            raise DatasetError("image cell has neither bytes nor path")
-        data = (root / path).read_bytes()
-    img = np.asarray(Image.open(io.BytesIO(data)))
-    return img[..., None] if img.ndim == 2 else img
-
-
-def column_to_numpy(col: pa.ChunkedArray | pa.Array, shape: list[int], key: str = "?") -> np.ndarray:
-    """A numeric parquet column (scalar, list, fixed-size list, nested) -> array [N, *shape]."""
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    if isinstance(arr.type, pa.ExtensionType):
-        arr = arr.storage
-    n = len(arr)
-    rows = np.arange(n)  # the dataset row of each element at the current nesting level
-    level = 0
-    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
-        if arr.null_count:
-            raise DatasetError(f"column '{key}' holds {arr.null_count} null lists")
-        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
-        if level < len(shape):
-            wrong = np.flatnonzero(lengths != shape[level])
-            if wrong.size:
-                r = int(rows[wrong[0]])
-                raise DatasetError(f"column '{key}': row {r} holds {int(lengths[wrong[0]])} values where info.json "
-                                   f"declares shape {list(shape)} ({len(np.unique(rows[wrong]))} bad rows)")
-        rows = np.repeat(rows, lengths)
-        arr = arr.flatten()
-        level += 1
-    if arr.null_count:
-        raise DatasetError(f"column '{key}' holds {arr.null_count} null values")
-    values = np.array(arr.to_numpy(zero_copy_only=False))  # writable copy, owned by numpy
-    size = int(np.prod(shape))
-    if values.size != n * size:
-        per_row = values.size / max(n, 1)
-        raise DatasetError(
-            f"column '{key}': info.json declares shape {list(shape)} ({size} values per frame), "
-            f"the parquet holds {per_row:g} per frame"
-        )
-    return values.reshape(n, *shape)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,7 +275,7 @@ class LeRobotWriter:
                                                   file_index=self._file_index % CHUNKS_SIZE)
         self._data_commit: contextlib.AbstractContextManager[Path] | None = None  # atomic_path of the data file
         self._schema = pa.schema(
-            [(k, _arrow_type(ft)) for k, ft in self.features.items()]
+            [(k, arrow_type(ft)) for k, ft in self.features.items()]
             + [("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
                ("index", pa.int64()), ("task_index", pa.int64())]
         )
@@ -376,7 +293,7 @@ class LeRobotWriter:
                check_finite: bool = True) -> "LeRobotWriter":
         """Open ``root`` for writing.  An existing dataset needs ``append=True`` and the same schema."""
         root = Path(root)
-        feats = _normalise_features(features)
+        feats = normalise_features(features)
         lock = WriterLock(root)  # before reading anything: the committed state cannot move under us
         try:
             return cls._open_locked(root, fps, robot_type, feats, append, check_finite, lock)
@@ -486,10 +403,10 @@ class LeRobotWriter:
         for k, ft in self.features.items():
             values = np.stack([f[k] for f in self._frames])  # [n, *shape]
             if ft["dtype"] == "image":
-                columns[k] = pa.array([{"bytes": _encode_png(img), "path": None} for img in values],
-                                      type=_arrow_type(ft))
+                columns[k] = pa.array([{"bytes": encode_png(img), "path": None} for img in values],
+                                      type=arrow_type(ft))
             else:
-                columns[k] = _fixed_list_array(values, ft["shape"])
+                columns[k] = fixed_list_array(values, ft["shape"])
             if ft["dtype"] != "bool":
                 ep_stats[k] = _stats_of(ft, values)
         frame_index = np.arange(n, dtype=np.int64)
@@ -850,7 +767,7 @@ class LeRobotDataset:
             return self.mapped[key].image(int(index))
         if key not in self._images:
             raise DatasetError(f"no image feature '{key}' loaded; loaded images: {', '.join(sorted(self._images)) or '(none)'}")
-        return _decode_image(self._images[key][int(index)].as_py(), self.root)
+        return decode_image(self._images[key][int(index)].as_py(), self.root)
 
     def task(self, index: int) -> str:
         return self.tasks[int(self.task_index[int(index)])]

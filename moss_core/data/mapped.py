@@ -36,7 +36,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from moss_core.data.lerobot import DatasetError, column_to_numpy
+from moss_core.data.cells import DatasetError, column_to_numpy, decode_image
 from moss_core.io import atomic_path
 
 CACHE_DIR = ".moss-cache"
@@ -234,6 +234,5 @@ class MappedImages(_PerFile):
         return self.maps[int(self._file[row])][int(self._pos[row])].as_py()
 
     def image(self, row: int) -> np.ndarray:
-        from moss_core.data.lerobot import _decode_image
 
-        return _decode_image(self.cell(row), self.root)
+        return decode_image(self.cell(row), self.root)
