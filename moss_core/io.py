@@ -97,6 +97,19 @@ def atomic_write_json(target: str | os.PathLike, obj: Any, *, indent: int | None
     return atomic_write_text(target, json.dumps(obj, indent=indent, sort_keys=sort_keys) + "\n")
 
 
+def append_json_line(target: str | os.PathLike, obj: Any) -> Path:
+    """Append ``obj`` as one JSON line to a log (metrics, validation curves), flushed and fsync-ed.
+
+    Not atomic like the writers above: a kill mid-write can leave a partial last line, which
+    the readers of these logs skip; a resumed run drops the lines past its checkpoint."""
+    line = json.dumps(obj) + "\n"
+    with open(target, "a", encoding="utf-8") as f:
+        f.write(line)
+        f.flush()
+        os.fsync(f.fileno())
+    return Path(target)
+
+
 @contextlib.contextmanager
 def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
     """Yield an empty temp folder; on success it replaces ``target`` whole (an old ``target`` is moved aside, then removed).

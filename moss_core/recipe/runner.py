@@ -22,7 +22,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -34,10 +34,11 @@ from moss_core.data.normalize import Normalizer
 from moss_core.data.order import batch_indices, dropout_mask
 from moss_core.data.validate import check_keys, check_shapes, check_finite
 from moss_core.data.windows import WindowedDataset
-from moss_core.io import CheckpointError, atomic_write_json
+from moss_core.io import CheckpointError, append_json_line, atomic_write_json, atomic_write_text
 from moss_core.model_files import load_parts, read_model_files
 from moss_core.recipe import checkpoint as ckpt
 from moss_core.recipe import distributed as dist_
+from moss_core.recipe import validation as val_
 from moss_core.recipe.schema import Recipe, RecipeError, apply_overrides, load_recipe, recipe_from_dict
 
 RUN_FILE = "run.json"
@@ -56,6 +57,8 @@ class Prepared:
     normalizer: Normalizer
     model: torch.nn.Module
     frame_keys: list[str]
+    train_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # frames batches draw from
+    validation_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # held-out episodes' frames
 
 
 def processor_modes(model_config, specs: Mapping[str, Any], vectors: list[str]) -> dict[str, str]:
@@ -114,7 +117,11 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
     normalizer = Normalizer.from_dataset(ds, processor_modes(model.config, specs, vectors))
     windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),
                               images=images, vectors=vectors)
-    return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys)
+    try:
+        train_rows, validation_rows = val_.split_episodes(ds, recipe.validation_episodes)
+    except ValueError as exc:
+        raise RecipeError(str(exc)) from None
+    return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys, train_rows, validation_rows)
 
 
 def embodiment_for_data(embodiment: str, robot_type: str | None, root: Path) -> str:
@@ -169,11 +176,19 @@ def step_generator(seed: int, step: int, rank: int, device: torch.device) -> tor
 
 def make_batch(prep: Prepared, step: int, ctx: dist_.DistContext) -> dict[str, Any]:
     r = prep.recipe
-    idx = batch_indices(r.seed, step, len(prep.dataset), r.batch_size, ctx.rank, ctx.world)
+    rows = prep.train_rows  # every frame, or those outside the held-out validation episodes
+    idx = rows[batch_indices(r.seed, step, len(rows), r.batch_size, ctx.rank, ctx.world)]
+    return batch_of_rows(prep, idx, ctx, step)
+
+
+def batch_of_rows(prep: Prepared, idx: np.ndarray, ctx: dist_.DistContext, step: int | None = None) -> dict[str, Any]:
+    """The normalised batch at dataset rows idx [B] on the run's device; ``step`` draws the
+    modality dropout of that training step (None: every sensor present, as in validation)."""
+    r = prep.recipe
     raw = prep.windows.batch(idx)
     for k in prep.frame_keys:
         raw[k] = torch.from_numpy(prep.dataset.arrays[k][idx])
-    if r.modality_dropout > 0:
+    if r.modality_dropout > 0 and step is not None:
         keep = dropout_mask(r.seed, step, ctx.rank, len(idx), list(prep.model.config.modalities), r.modality_dropout)
         for m, present in keep.items():
             raw[f"observation.{m}.present"] = torch.from_numpy(present)
@@ -201,7 +216,7 @@ def _run_config(prep: Prepared, step: int, stage: str) -> dict[str, Any]:
         "recipe": prep.recipe.to_dict(),
         "data": {"root": str(prep.data_root.resolve()), "num_frames": len(prep.dataset),
                  "num_episodes": len(prep.dataset.episodes), "fps": prep.dataset.fps,
-                 "robot_type": prep.dataset.robot_type},
+                 "robot_type": prep.dataset.robot_type, "validation_frames": int(len(prep.validation_rows))},
         "train": {"step": step, "stage": stage},
         "weights": getattr(prep.model, "weights_source", None),  # {"path", "sha256"} of a released checkpoint
     }
@@ -211,8 +226,19 @@ def _truncate_metrics(path: Path, step: int) -> None:
     """Drop metric lines past ``step`` (written by the run that stopped after its checkpoint)."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    path.write_text("".join(ln + "\n" for ln in keep))
+    keep = [ln for ln, rec in _json_lines(path) if rec.get("step", 0) <= step]
+    atomic_write_text(path, "".join(ln + "\n" for ln in keep))
+
+
+def _json_lines(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(line, record) of a JSON-lines log; a partial last line (a kill mid-append) is skipped."""
+    out = []
+    for ln in path.read_text().splitlines():
+        try:
+            out.append((ln, json.loads(ln)))
+        except ValueError:
+            continue
+    return out
 
 
 #: recipe keys a resume may change: they extend or re-time the run, never the model or its math
@@ -347,7 +373,9 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
         if not (out / RUN_FILE).exists():
             atomic_write_json(out / RUN_FILE, _run_config(prep, 0, stages[0][0]), sort_keys=True)
         _truncate_metrics(out / METRICS, step)
+        _truncate_metrics(out / val_.VALIDATION, step)
     dist_.barrier(ctx)
+    validate = _validator(prep, out, ctx)
     if state is not None and step >= total:
         if progress and ctx.is_main:
             print(f"run {out} is already complete ({step} of {total} steps); nothing to train (extend it with "
@@ -358,6 +386,8 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
         if on_end is not None:
             on_end(model)
         return out
+    if validate is not None and step == 0 and not val_.read_curve(out):
+        validate(0, stages[0][0])  # the curve's start: the initial (or init_from) weights
     bar = _Progress(total, step, enabled=progress and ctx.is_main)
     stop = total if max_steps is None else min(total, max_steps)
     begin = 0
@@ -409,6 +439,9 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
                     bar.update(step, rec_)
                 else:
                     bar.update(step, None)
+                if validate is not None and (step % max(rec.validation_every, 1) == 0 and rec.validation_every
+                                             or step == end):
+                    t_log += validate(step, name)  # before the checkpoint: a resume re-records it
                 if step % rec.checkpoint_every == 0 or at_end:
                     _save(prep, out, ctx, step, name, opt, sched)
             begin = end
@@ -425,6 +458,28 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
     finally:
         bar.close()
     return out
+
+
+def _validator(prep: Prepared, out: Path, ctx: dist_.DistContext) -> Callable[[int, str], float] | None:
+    """validate(step, stage) -> seconds it took: appends the validation record of the current
+    weights to ``validation.jsonl`` (rank 0); None when the recipe holds no episodes out."""
+    rec = prep.recipe
+    if not len(prep.validation_rows):
+        return None
+    if ctx.enabled and ctx.strategy == "fsdp":
+        raise RecipeError("validation_episodes under distributed.strategy 'fsdp' is not supported (the held-out loss "
+                          "runs the unsharded model on rank 0); use strategy 'ddp' or validation_episodes=0")
+    frames = val_.validation_frames(prep.validation_rows, rec.validation_frames)
+
+    def validate(step: int, stage: str) -> float:
+        if not ctx.is_main:
+            return 0.0
+        t0 = time.perf_counter()
+        record = val_.evaluate(prep, frames, lambda rows: batch_of_rows(prep, rows, ctx), rec.lambda_phy)
+        append_json_line(out / val_.VALIDATION, {"step": step, "stage": stage, **record})
+        return time.perf_counter() - t0
+
+    return validate
 
 
 def _save(prep: Prepared, out: Path, ctx, step: int, stage: str, opt, sched) -> None:

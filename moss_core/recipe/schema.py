@@ -83,6 +83,9 @@ class Recipe:
     checkpoint_every: int = 1000
     checkpoint_keep: int = 2  # newest step checkpoints kept; >= 2 leaves a fallback if the latest is damaged
     log_every: int = 10
+    validation_episodes: float = 0.0  # fraction of each task's episodes held out for validation; 0 = none
+    validation_every: int = 0  # validation loss on the held-out episodes every K steps (and at stage ends); 0 = off
+    validation_frames: int = 256  # held-out frames the validation loss averages over (evenly spaced)
     init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
     weights: str = ""  # a released expert checkpoint (file, shards, folder): as `moss build --weights`
     device: str = "auto"  # "auto" | "cpu" | "cuda"
@@ -136,6 +139,15 @@ class Recipe:
         if self.variant == "single_stream" and (self.silent_start or self.stream_width):
             raise RecipeError("silent_start and stream_width shape the decoupled streams; variant 'single_stream' "
                               "has none (use variant \"moss\" or leave them off)")
+        if not 0.0 <= self.validation_episodes < 1.0:
+            raise RecipeError(f"validation_episodes must be in [0, 1) (a fraction of each task's episodes), "
+                              f"got {self.validation_episodes}")
+        if self.validation_every < 0 or self.validation_frames < 1:
+            raise RecipeError(f"validation_every must be >= 0 and validation_frames >= 1, got "
+                              f"{self.validation_every} and {self.validation_frames}")
+        if self.validation_every and not self.validation_episodes:
+            raise RecipeError("validation_every needs held-out episodes: set validation_episodes to a fraction in "
+                              "(0, 1), e.g. 0.1")
         if not 0.0 <= self.modality_dropout < 1.0:
             raise RecipeError(f"modality_dropout must be in [0, 1), got {self.modality_dropout}")
         if self.weights and self.init_from:
