@@ -47,7 +47,32 @@ def test_every_phase_writes_its_files(run):
     assert [f.stem for f in figures] == ["moss_tt__BoardWipe", "moss_tt__SortByWeight"]
     assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in figures) and "figures/" in md
     timings = json.loads((out / "timings.json").read_text())
-    assert set(timings) == {"collect", "pretrain", "finetune", "evaluate", "report"}
+    assert set(timings) == {"collect", "budget", "pretrain", "finetune", "evaluate", "report"}
+
+
+def test_budget_phase_fixes_the_steps_every_run_then_trains_with(run):
+    out, _ = run
+    budget = json.loads((out / "budget.json").read_text())
+    assert budget["format"] == "moss.budget/1" and set(budget["experts"]) == {"gr00t_n15", "pi0"}
+    for name in ("pretrain_gr00t_n15", "pretrain_pi0", "base", "moss_tt", "pi0_moss_torque"):
+        assert (out / "runs" / "budget" / name / "validation.jsonl").is_file(), name  # the pilots' curves
+    for run_name, expert in (("base_s1", "gr00t_n15"), ("moss_tt_s0", "gr00t_n15"), ("pi0_moss_torque_s0", "pi0")):
+        recipe = json.loads((out / "runs" / run_name / "run.json").read_text())["recipe"]
+        steps = budget["experts"][expert]
+        assert recipe["stage2"]["steps"] == steps["stage2_steps"] and recipe["validation_episodes"] == 0.5
+        if not run_name.startswith("base"):
+            assert recipe["stage1"]["steps"] == steps["stage1_steps"]
+    pre = json.loads((out / "runs" / "pretrain_pi0" / "run.json").read_text())["recipe"]
+    assert pre["stage2"]["steps"] == budget["experts"]["pi0"]["pretrain_steps"]
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert meta["budget"]["gr00t_n15"]["stage2"] == budget["experts"]["gr00t_n15"]["stage2_steps"]
+    probes = {(p["variant"], p["seed"]): p for p in meta["streams"]}
+    assert set(probes) == {("moss_tt", 0), ("pi0_moss_torque", 0)}  # the runs with streams
+    assert probes[("moss_tt", 0)]["init"]["step"] == 0 and probes[("moss_tt", 0)]["init"]["action_change"] > 0
+    md = (out / "results.md").read_text()
+    assert "## Training budget from validation loss" in md and "## The streams' effect on the action output" in md
+    png = out / "plots" / "validation_stage2_gr00t_n15.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "plots/validation_stage2_gr00t_n15.png" in md
 
 
 def test_rerun_recording_has_attention_and_predictions(run):

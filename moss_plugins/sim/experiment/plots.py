@@ -57,6 +57,35 @@ def plot_success_bars(summary: Summary, path: str | Path, title: str = "") -> Pa
     return Path(path)
 
 
+def plot_validation_curves(curves: Mapping[str, tuple[Sequence[float], Sequence[float]]], path: str | Path,
+                           title: str, ylabel: str, marks: Mapping[str, float] | None = None,
+                           bands: Mapping[str, tuple[Sequence[float], Sequence[float]]] | None = None) -> Path:
+    """Validation loss against step, one line per run (label -> (steps [N], values [N])).
+
+    marks: vertical lines (label -> step), e.g. the chosen budget or an overtake.
+    bands: label -> (low [N], high [N]) shaded around that label's line (e.g. min/max over seeds)."""
+    fig = _figure(7.0, 3.6)
+    ax = fig.add_subplot()
+    for label, (steps, values) in curves.items():
+        line, = ax.plot(np.asarray(steps, dtype=np.float64), np.asarray(values, dtype=np.float64), marker=".",
+                        lw=1.3, label=label)
+        if bands and label in bands:
+            lo, hi = bands[label]
+            ax.fill_between(np.asarray(steps, dtype=np.float64), lo, hi, color=line.get_color(), alpha=0.2)
+    for k, (label, step) in enumerate((marks or {}).items()):
+        if step is not None:
+            ax.axvline(float(step), color=f"C{7 + k % 3}", ls="--", lw=1.0, label=f"{label}: {step:g}")
+    ax.set_xlabel("step (from the start of the stage)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return Path(path)
+
+
 def plot_traces(path: str | Path, measured: tuple[Any, Any], predictions: Sequence[tuple[Any, Any]] = (),
                 attention_z: Mapping[str, tuple[Any, Any]] | None = None, label: str = "signal",
                 units: str = "", title: str = "") -> Path:

@@ -48,8 +48,16 @@ def collect_results(exp: "Experiment") -> list[EvalResult]:
 
 def write_experiment_report(exp: "Experiment", timings: dict[str, float]) -> Path:
     """One Markdown report per [[tables]] entry, stitched into OUT/results.md (+ JSON, PNGs)."""
+    from moss_plugins.sim.experiment.curves import probe_table, stream_probes, validation_section
+    from moss_plugins.sim.experiment.runner import read_budget
+
     rows = collect_results(exp)
-    save_results(exp.out / "results.json", rows, {"experiment": exp.config.get("name", ""), "timings_s": timings})
+    budget = read_budget(exp)
+    curves_md, curves = validation_section(exp, budget, exp.out / "plots")
+    probes = stream_probes(exp)
+    save_results(exp.out / "results.json", rows, {"experiment": exp.config.get("name", ""), "timings_s": timings,
+                                                  "budget": curves.get("steps"), "overtake": curves.get("overtake"),
+                                                  "streams": probes})
     parts = [f"# {exp.config.get('name', 'experiment')}: results\n"]
     for i, table in enumerate(exp.config.get("tables", [])):
         wanted = [(r.partition("@")[0], r.partition("@")[2]) for r in table["rows"]]
@@ -64,6 +72,7 @@ def write_experiment_report(exp: "Experiment", timings: dict[str, float]) -> Pat
         parts.append(body)
     for decision in exp.config.get("decisions", []):
         parts.append(decision_table(rows, decision))
+    parts += [p for p in (curves_md, probe_table(probes)) if p]
     figures = [recording_figure(rrd, exp.out / "figures") for rrd in sorted((exp.out / "recordings").glob("*.rrd"))]
     if figures:
         parts.append("## Inside one episode (rerun recordings)\n\nMeasured signal against each re-plan's predicted "

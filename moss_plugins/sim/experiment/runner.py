@@ -1,6 +1,7 @@
 """`moss experiment CONFIG`: the paper's tables re-run in simulation, resumable.
 
     collect  -> OUT/data                      (scripted experts, all tasks, one LeRobot dataset)
+    budget   -> OUT/runs/budget/*, OUT/budget.json   (pilot runs; the steps from validation loss, see budget.py)
     pretrain -> OUT/runs/pretrain_<expert>    (base policy: backbone + expert, no streams)
     finetune -> OUT/runs/<variant>_s<seed>    (every variant, init_from the pretrained base)
     evaluate -> OUT/results/<row>__s<seed>__<task>.json   (held-out seeds)
@@ -9,6 +10,12 @@
 Every job writes its output atomically and is skipped when the output exists, so re-running
 the same command resumes: a half-finished training run continues from its last checkpoint.
 Jobs of one phase run in ``workers`` processes (one torch thread each).
+
+Steps: with a ``[budget]`` table every training run holds out the same validation episodes,
+the budget phase chooses pretraining and stage 1 / stage 2 steps per expert from pilot runs'
+validation curves and writes OUT/budget.json, and the later phases read it (they refuse to
+start without it).  Without ``[budget]`` the config fixes the steps explicitly
+(``[pretrain] steps``, ``[finetune] stage1_steps`` / ``stage2_steps``).
 """
 
 from __future__ import annotations
@@ -29,10 +36,13 @@ from moss_core.io import atomic_write_json, atomic_write_text
 
 console = Console()
 
-KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "pretrain", "finetune", "eval", "experts",
-             "variants", "tables", "quick", "decisions"}
+KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "budget", "pretrain", "finetune", "eval",
+             "experts", "variants", "tables", "quick", "decisions"}
 VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions", "one_stage", "future_prediction",
-                "modality_dropout", "shared_tau", "lambda_phy"}
+                "modality_dropout", "shared_tau", "lambda_phy", "silent_start", "stream_width"}
+BUDGET_KEYS = {"pilots", "validation_episodes", "validation_every", "validation_frames", "window", "min_improvement",
+               "pretrain_max_steps", "stage1_max_steps", "stage2_max_steps"}
+EXPLICIT_STEPS = (("pretrain", "steps"), ("finetune", "stage1_steps"), ("finetune", "stage2_steps"))
 
 
 class ExperimentError(ValueError):
@@ -58,6 +68,7 @@ class Experiment:
     config: dict[str, Any]
     out: Path
     variants: list[Variant]
+    pilots: list[Variant] = field(default_factory=list)  # [budget] pilots (also when --quick leaves them out)
 
     @property
     def tasks(self) -> list[str]:
@@ -91,7 +102,7 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
                 cfg.setdefault(key, {}).update(value)
             else:
                 cfg[key] = value
-    variants = []
+    variants, every = [], {}
     for raw in cfg.get("variants", []):
         unknown = set(raw) - VARIANT_KEYS
         if unknown:
@@ -108,11 +119,14 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
         if quick_seeds is not None:
             v = Variant(v.name, v.expert, v.variant, v.modalities, quick_seeds[: len(v.seeds)] or quick_seeds,
                         v.conditions, v.overrides)
+        every[v.name] = v
         if keep_variants is None or v.name in keep_variants:
             variants.append(v)
     names = [v.name for v in variants]
     if len(set(names)) != len(names):
         raise ExperimentError(f"duplicate variant names in {path}")
+    _check_budget(cfg, path, list(every))
+    pilots = [every[n] for n in cfg.get("budget", {}).get("pilots", [])]
     for cond in (c for v in variants for c in v.conditions):
         kind, _, mod = cond.partition(":")
         if kind not in ("dead", "zero") or not mod:
@@ -121,7 +135,33 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "experiment.toml", path.read_text())  # the run's config, kept beside its results
     atomic_write_text(out / "experiment.resolved.json", json.dumps({"quick": quick, "config": cfg}, indent=2, default=str))
-    return Experiment(cfg, out, variants)
+    return Experiment(cfg, out, variants, pilots)
+
+
+def _check_budget(cfg: dict[str, Any], path: Path, all_names: list[str]) -> None:
+    """[budget] keys known and complete, pilots named among the variants, and the steps fixed
+    in exactly one place: by the budget phase or explicitly."""
+    b = cfg.get("budget")
+    explicit = [f"{sec}.{key}" for sec, key in EXPLICIT_STEPS if key in cfg.get(sec, {})]
+    if b is None:
+        missing = [f"{sec}.{key}" for sec, key in EXPLICIT_STEPS if key not in cfg.get(sec, {})]
+        if missing:
+            raise ExperimentError(f"{path}: without a [budget] table the steps must be fixed explicitly; missing "
+                                  f"{', '.join(missing)}")
+        return
+    if explicit:
+        raise ExperimentError(f"{path}: [budget] chooses the steps from validation loss, so {', '.join(explicit)} "
+                              "must not be set too (remove one of them)")
+    unknown, missing = set(b) - BUDGET_KEYS, BUDGET_KEYS - set(b)
+    if unknown or missing:
+        raise ExperimentError(f"{path}: [budget] unknown key(s) {sorted(unknown)}, missing key(s) {sorted(missing)}; "
+                              f"keys: {', '.join(sorted(BUDGET_KEYS))}")
+    for name in b["pilots"]:
+        if name not in all_names:
+            raise ExperimentError(f"[budget] pilot '{name}' is no variant; variants: {', '.join(all_names)}")
+    if not 0 < float(b["validation_episodes"]) < 1 or int(b["validation_every"]) < 1:
+        raise ExperimentError(f"[budget] validation_episodes must be in (0, 1) and validation_every >= 1, got "
+                              f"{b['validation_episodes']} and {b['validation_every']}")
 
 
 # ---------------------------------------------------------------------------------- jobs
@@ -195,6 +235,108 @@ def eval_job(checkpoint: str, task: str, episodes: int, seed: int, n_action_step
     return result
 
 
+# ---------------------------------------------------------------------------------- steps
+BUDGET_FILE = "budget.json"
+
+
+def validation_overrides(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The held-out split every training run of a budgeted experiment shares ({} without [budget])."""
+    b = cfg.get("budget")
+    if not b:
+        return {}
+    return {"validation_episodes": float(b["validation_episodes"]), "validation_every": int(b["validation_every"]),
+            "validation_frames": int(b["validation_frames"])}
+
+
+def pretrain_overrides(cfg: dict[str, Any], steps: int) -> dict[str, Any]:
+    return {"variant": "base", "modalities": [], "stage2.steps": int(steps),
+            "stage2.lr": float(cfg.get("pretrain", {}).get("lr", 1e-3)), "seed": 0, **validation_overrides(cfg)}
+
+
+def finetune_overrides(cfg: dict[str, Any], v: Variant, seed: int, init: Path, stage1: int, stage2: int) -> dict[str, Any]:
+    return {"variant": v.variant, "modalities": list(v.modalities), "seed": seed, "stage1.steps": int(stage1),
+            "stage2.steps": int(stage2), "init_from": str(init), **validation_overrides(cfg), **v.overrides}
+
+
+def _budget_config(cfg: dict[str, Any]) -> dict[str, Any]:
+    """What the budget depends on: a budget.json chosen under other settings is refused."""
+    return {"budget": cfg["budget"], "tasks": cfg["tasks"], "collect": cfg["collect"],
+            "pretrain_lr": float(cfg.get("pretrain", {}).get("lr", 1e-3)),
+            "experts": {e: cfg["experts"][e]["recipe"] for e in sorted(cfg["experts"])}}
+
+
+def read_budget(exp: Experiment) -> dict[str, Any] | None:
+    """OUT/budget.json, checked against the config (None when it is not there)."""
+    path = exp.out / BUDGET_FILE
+    if not path.exists():
+        return None
+    doc = json.loads(path.read_text())
+    if doc.get("config") != _budget_config(exp.config):
+        raise ExperimentError(f"{path} was chosen under other settings than this config's [budget], tasks, collect or "
+                              f"expert recipes; delete it and {exp.out / 'runs' / 'budget'} to choose again, or use "
+                              "another --out")
+    return doc
+
+
+def training_steps(exp: Experiment) -> dict[str, dict[str, int]]:
+    """{expert: {"pretrain", "stage1", "stage2"}}: from budget.json, or the config's explicit steps."""
+    cfg = exp.config
+    experts = sorted({v.expert for v in exp.variants})
+    if "budget" not in cfg:
+        ft = cfg["finetune"]
+        return {e: {"pretrain": int(cfg["pretrain"]["steps"]), "stage1": int(ft["stage1_steps"]),
+                    "stage2": int(ft["stage2_steps"])} for e in experts}
+    doc = read_budget(exp)
+    if doc is None:
+        raise ExperimentError(f"{exp.out / BUDGET_FILE} is missing: the budget phase did not finish (a pilot run "
+                              "failed, see above); pretraining, fine-tuning and evaluation need the steps it fixes")
+    missing = [e for e in experts if e not in doc["experts"]]
+    if missing:
+        raise ExperimentError(f"{exp.out / BUDGET_FILE} has no steps for expert(s) {', '.join(missing)}; add a pilot "
+                              "of each expert to [budget] pilots")
+    return {e: {"pretrain": int(doc["experts"][e]["pretrain_steps"]), "stage1": int(doc["experts"][e]["stage1_steps"]),
+                "stage2": int(doc["experts"][e]["stage2_steps"])} for e in experts}
+
+
+def run_budget(exp: Experiment, data: Path) -> dict[str, Any]:
+    """Pilot pretraining per expert (at pretrain_max_steps), pilot fine-tunes from it (at the
+    stage maxima), the rule on their validation curves -> OUT/budget.json + plots/budget_<expert>.png."""
+    from moss_core.recipe.validation import read_curve
+    from moss_plugins.sim.experiment import budget as budget_
+    from moss_plugins.sim.experiment.plots import plot_validation_curves
+
+    doc = read_budget(exp)
+    if doc is not None:
+        return doc
+    cfg, out, b = exp.config, exp.out, exp.config["budget"]
+    root = out / "runs" / "budget"
+    experts = sorted({v.expert for v in exp.pilots})
+    pre = {e: root / f"pretrain_{e}" for e in experts}
+    failed = []
+    for what, jobs in (
+        ("budget: pretrain pilots", [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(pre[e]),
+                                      pretrain_overrides(cfg, b["pretrain_max_steps"]))) for e in experts]),
+        ("budget: fine-tune pilots", [(v.name, train_job, (cfg["experts"][v.expert]["recipe"], str(data),
+                                       str(root / v.name), finetune_overrides(
+                                           cfg, v, v.seeds[0], pre[v.expert] / "final", b["stage1_max_steps"],
+                                           b["stage2_max_steps"]))) for v in exp.pilots]),
+    ):
+        results = _run_parallel(jobs, exp.workers, what)
+        failed += [f"{name} ({type(r).__name__}: {r})" for name, r in results.items() if isinstance(r, Exception)]
+        if failed:
+            raise ExperimentError(f"budget: pilot run(s) failed: {'; '.join(failed)}; {out / BUDGET_FILE} not written")
+    doc = budget_.choose({e: read_curve(pre[e]) for e in experts},
+                         {v.name: {"expert": v.expert, "variant": v.variant, "curve": read_curve(root / v.name)}
+                          for v in exp.pilots}, int(b["window"]), float(b["min_improvement"]))
+    doc["config"] = _budget_config(cfg)
+    for e, info in doc["experts"].items():
+        curves = {n: p["stage2"]["curve"] for n, p in info["pilots"].items()}
+        plot_validation_curves(curves, out / "plots" / f"budget_{e}.png", f"pilot runs, {e}: stage 2",
+                               "validation L_act", marks={"stage 2 steps": info["stage2_steps"]})
+    atomic_write_json(out / BUDGET_FILE, doc)
+    return doc
+
+
 # ---------------------------------------------------------------------------------- phases
 def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: str) -> dict[str, Any]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -238,22 +380,23 @@ def run_experiment(exp: Experiment) -> Path:
         ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))]
     phase("collect", lambda: _run_parallel(jobs, 1, "collect"))
 
+    if "budget" in cfg:
+        console.rule("budget: pilot runs, steps from validation loss")
+        phase("budget", lambda: run_budget(exp, data))
+    steps = training_steps(exp)  # refuses without budget.json when the budget phase sets the steps
+
     experts = sorted({v.expert for v in exp.variants})
-    pre = cfg["pretrain"]
     console.rule("pretrain base policies")
     phase("pretrain", lambda: _run_parallel(
         [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
-          {"variant": "base", "modalities": [], "stage2.steps": int(pre["steps"]),
-           "stage2.lr": float(pre.get("lr", 1e-3)), "seed": 0}))
+          pretrain_overrides(cfg, steps[e]["pretrain"])))
          for e in experts], exp.workers, "pretrain"))
 
-    ft = cfg["finetune"]
     jobs = []
     for v in exp.variants:
         for seed in v.seeds:
-            overrides = {"variant": v.variant, "modalities": list(v.modalities), "seed": seed,
-                         "stage1.steps": int(ft["stage1_steps"]), "stage2.steps": int(ft["stage2_steps"]),
-                         "init_from": str(out / "runs" / f"pretrain_{v.expert}" / "final"), **v.overrides}
+            overrides = finetune_overrides(cfg, v, seed, out / "runs" / f"pretrain_{v.expert}" / "final",
+                                           steps[v.expert]["stage1"], steps[v.expert]["stage2"])
             jobs.append((v.run_name(seed), train_job,
                          (cfg["experts"][v.expert]["recipe"], str(data), str(out / "runs" / v.run_name(seed)), overrides)))
     console.rule(f"fine-tune {len(jobs)} runs")

@@ -1,0 +1,139 @@
+"""The budget rule (steps from validation loss), its use by the experiment, and the new
+variant keys: properties of the rule on synthetic curves, one step count per expert for
+every row, the refusal to train or evaluate without budget.json, and silent_start /
+stream_width rows reaching the training runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from moss_plugins.sim.experiment import budget as budget_
+from moss_plugins.sim.experiment.runner import (
+    ExperimentError,
+    finetune_overrides,
+    load_experiment,
+    training_steps,
+)
+
+STEPS = list(range(0, 2001, 50))
+
+
+def plateau(scale=1.0, rate=300.0, floor=1.0):
+    return [scale * (floor + 9 * np.exp(-s / rate)) for s in STEPS]
+
+
+def test_stop_step_is_where_the_smoothed_curve_stops_improving():
+    w, x = 3, 0.02
+    losses = plateau()
+    step, more = budget_.stop_step(STEPS, losses, w, x)
+    assert not more and 0 < step < STEPS[-1]
+    s = budget_.smoothed(losses, w)
+    i = STEPS.index(step)
+    assert s[i + 1: i + 1 + w].min() > (1 - x) * s[i]  # flat from here on
+    for j in range(1, i):  # and every earlier point still had a > x improvement ahead
+        assert s[j + 1: j + 1 + w].min() <= (1 - x) * s[j]
+    # scale-free (a relative threshold), later for a slower curve, earlier for a looser threshold
+    assert budget_.stop_step(STEPS, plateau(scale=7.0), w, x) == (step, False)
+    assert budget_.stop_step(STEPS, plateau(rate=600.0), w, x)[0] > step
+    assert budget_.stop_step(STEPS, losses, w, 0.1)[0] < step
+
+
+def test_stop_step_flags_a_curve_that_never_flattens_and_never_returns_zero():
+    falling = [10.0 - 0.004 * s for s in STEPS]  # > 2 % better every window to the end
+    assert budget_.stop_step(STEPS, falling, 3, 0.02) == (STEPS[-1], True)
+    flat = [1.0] * len(STEPS)
+    assert budget_.stop_step(STEPS, flat, 3, 0.02) == (STEPS[1], False)  # one interval, never 0 steps
+    with pytest.raises(ValueError, match="as many steps as losses"):
+        budget_.stop_step(STEPS, flat[:-1], 3, 0.02)
+
+
+def test_overtake_is_where_moss_stays_below_the_base():
+    base = (STEPS, [1.0] * len(STEPS))
+    moss = (STEPS, [2.0 - 0.001 * s for s in STEPS])  # starts worse, crosses 1.0 at step 1000
+    at = budget_.overtake_step(base, moss, 1)
+    assert at == 1050
+    assert budget_.overtake_step(base, (STEPS, [1.5] * len(STEPS)), 1) is None
+    dip = (STEPS, [0.5 if s == 100 else 1.5 for s in STEPS])  # below once, not for good
+    assert budget_.overtake_step(base, dip, 1) is None
+
+
+def records(stages):
+    """[(stage, key, steps, values)] -> validation records as the runner writes them: a stage
+    after the first starts at the record that closed the stage before (its step 0)."""
+    out, origin = [], 0
+    for stage, key, steps, values in stages:
+        if out:
+            out[-1][key] = values[0]  # the closing record is the next stage's first point
+        for s, v in zip(steps, values):
+            if out and s == 0:
+                continue
+            out.append({"step": origin + s, "stage": stage, "act": 5.0, "phy": 0.0, key: v})
+        origin += steps[-1]
+    return out
+
+
+def test_choose_gives_every_row_of_an_expert_the_largest_pilot_step():
+    short, long_ = plateau(rate=100.0), plateau(rate=500.0)
+    pilots = {"base": {"expert": "e", "variant": "base", "curve": records([("stage2", "act", STEPS, short)])},
+              "moss": {"expert": "e", "variant": "moss",
+                       "curve": records([("stage1", "phy", STEPS[:9], plateau(rate=60.0)[:9]),
+                                         ("stage2", "act", STEPS, long_)])}}
+    doc = budget_.choose({"e": records([("stage2", "act", STEPS, plateau())])}, pilots, 3, 0.02)
+    e = doc["experts"]["e"]
+    assert e["stage2_steps"] == max(budget_.stop_step(STEPS, c, 3, 0.02)[0] for c in (short, long_))
+    assert e["stage2_steps"] == e["pilots"]["moss"]["stage2"]["steps"] > e["pilots"]["base"]["stage2"]["steps"]
+    assert e["stage1_steps"] == budget_.stop_step(STEPS[:9], plateau(rate=60.0)[:9], 3, 0.02)[0]
+    assert e["pretrain_steps"] == budget_.stop_step(STEPS, plateau(), 3, 0.02)[0]
+    assert e["overtake"]["reference"] == "base" and "moss" in e["overtake"]["stage2_step"]
+    with pytest.raises(ValueError, match="no MoSS pilot with a stage 1"):
+        budget_.choose({"e": records([("stage2", "act", STEPS, plateau())])}, {"base": pilots["base"]}, 3, 0.02)
+
+
+def test_table1_sets_its_steps_by_the_budget_and_refuses_without_budget_json(tmp_path):
+    exp = load_experiment("recipes/sim_table1.toml", tmp_path / "out")
+    assert {p.name for p in exp.pilots} >= {"base", "moss_tactile_torque", "pi0_base", "pi0_moss_tactile_torque"}
+    with pytest.raises(ExperimentError, match="budget.json is missing"):
+        training_steps(exp)
+    steps = {"pretrain_steps": 900, "stage1_steps": 150, "stage2_steps": 450}
+    from moss_plugins.sim.experiment.runner import _budget_config
+
+    doc = {"format": budget_.FORMAT, "experts": {"gr00t_n15": steps, "pi0": dict(steps, stage2_steps=600)},
+           "config": _budget_config(exp.config)}
+    (exp.out / "budget.json").write_text(json.dumps(doc))
+    got = training_steps(exp)
+    assert got["gr00t_n15"] == {"pretrain": 900, "stage1": 150, "stage2": 450} and got["pi0"]["stage2"] == 600
+    other = load_experiment("recipes/sim_table1.toml", tmp_path / "out", quick=True)  # other [budget] settings
+    with pytest.raises(ExperimentError, match="chosen under other settings"):
+        training_steps(other)
+
+
+def test_steps_are_fixed_in_one_place(tmp_path):
+    text = open("recipes/sim_table1.toml").read()
+    both = tmp_path / "both.toml"
+    both.write_text(text.replace("[finetune]", "[finetune]\nstage2_steps = 600", 1))
+    with pytest.raises(ExperimentError, match="must not be set too"):
+        load_experiment(both, tmp_path / "o1")
+    bad = tmp_path / "pilot.toml"
+    bad.write_text(text.replace('pilots = ["base"', 'pilots = ["nope", "base"', 1))
+    with pytest.raises(ExperimentError, match="pilot 'nope' is no variant"):
+        load_experiment(bad, tmp_path / "o2")
+
+
+def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
+    from moss_core.recipe.schema import load_recipe
+
+    exp = load_experiment("recipes/sim_table1.toml", tmp_path / "out")
+    rows = {v.name: v for v in exp.variants}
+    for name, key, value in (("moss_tactile_torque_silent", "silent_start", True),
+                             ("moss_tactile_torque_lean", "stream_width", 32),
+                             ("pi0_moss_tactile_torque_silent", "silent_start", True)):
+        v = rows[name]
+        over = finetune_overrides(exp.config, v, v.seeds[0], tmp_path / "init", 10, 20)
+        recipe = load_recipe(exp.config["experts"][v.expert]["recipe"], {k: val for k, val in over.items()})
+        assert getattr(recipe, key) == value and recipe.validation_episodes == exp.config["budget"]["validation_episodes"]
+    for name in ("base", "moss_tactile_torque", "pi0_base", "pi0_moss_tactile_torque"):
+        assert len(rows[name].seeds) == 3, name  # headline rows: 3 training seeds on both experts
+    assert exp.config["eval"]["episodes"] >= 50
