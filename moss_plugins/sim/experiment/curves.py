@@ -122,7 +122,7 @@ def validation_section(exp: "Experiment", budget: dict[str, Any] | None, figures
                                      "validation L_act", marks={f"{n} overtakes": s for n, s in over.items()},
                                      bands={f"{n} ({c['seeds']} seed{'s' * (c['seeds'] > 1)})": (c["low"], c["high"])
                                             for n, c in mine.items()})
-        said = "; ".join(f"`{n}` overtakes `{base}` from stage-2 step {s} on" if s is not None
+        said = "no base row of this expert to compare with" if base is None else "; ".join(f"`{n}` overtakes `{base}` from stage-2 step {s} on" if s is not None
                          else f"`{n}` never stays below `{base}`" for n, s in over.items())
         pilot_fig = figures / f"budget_{e}.png"
         pilot_md = f"![pilot runs {e}]({pilot_fig.relative_to(exp.out)})\n" if pilot_fig.exists() else ""

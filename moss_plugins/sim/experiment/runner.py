@@ -366,10 +366,11 @@ def run_experiment(exp: Experiment) -> Path:
 
     def phase(name: str, fn: Callable[[], Any]) -> Any:
         t0 = time.perf_counter()
-        result = fn()
-        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-        atomic_write_json(out / "timings.json", timings)
-        return result
+        try:
+            return fn()
+        finally:  # also a stopped (Ctrl-C) piece of a resumed run counts
+            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+            atomic_write_json(out / "timings.json", timings)
 
     data = out / "data"
     c = cfg["collect"]
