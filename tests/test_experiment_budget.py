@@ -137,3 +137,21 @@ def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
     for name in ("base", "moss_tactile_torque", "pi0_base", "pi0_moss_tactile_torque"):
         assert len(rows[name].seeds) == 3, name  # headline rows: 3 training seeds on both experts
     assert exp.config["eval"]["episodes"] >= 50
+
+
+def test_a_run_folder_from_before_the_validation_keys_is_still_recognised(tmp_path):
+    """An explicit-steps experiment resumed over run folders written before validation_* existed."""
+    from moss_core.recipe.schema import load_recipe
+    from moss_plugins.sim.experiment.runner import train_job
+
+    overrides = {"variant": "base", "modalities": [], "stage2.steps": 20, "seed": 0}
+    args = [f"{k}={json.dumps(v)}" for k, v in overrides.items()]
+    old = load_recipe("sim_gr00t_small", args).to_dict()
+    for key in ("validation_episodes", "validation_every", "validation_frames"):
+        del old[key]
+    run = tmp_path / "run"
+    (run / "final").mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"recipe": old}))
+    assert train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), overrides) == str(run)
+    with pytest.raises(ExperimentError, match=r"other settings \(validation_episodes"):
+        train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), {**overrides, "validation_episodes": 0.1})

@@ -200,11 +200,13 @@ def train_job(recipe: str, data: str, out: str, overrides: dict[str, Any]) -> st
     directory trained with other settings than the config asks for now is an error (never
     silently reused)."""
     from moss_core.recipe import load_recipe, train
+    from moss_core.recipe.schema import Recipe
 
     out_p = Path(out)
     args = [f"{k}={json.dumps(v)}" for k, v in overrides.items()]
     if (out_p / "run.json").exists():
-        saved = json.loads((out_p / "run.json").read_text())["recipe"]
+        default = Recipe().to_dict()  # a key the run predates had its default value then
+        saved = {**default, **json.loads((out_p / "run.json").read_text())["recipe"]}
         wanted = load_recipe(recipe, args).to_dict()
         differ = sorted(k for k in wanted if k != "name" and saved.get(k) != wanted[k])
         if differ:
@@ -268,7 +270,7 @@ def _budget_config(cfg: dict[str, Any]) -> dict[str, Any]:
 def read_budget(exp: Experiment) -> dict[str, Any] | None:
     """OUT/budget.json, checked against the config (None when it is not there)."""
     path = exp.out / BUDGET_FILE
-    if not path.exists():
+    if "budget" not in exp.config or not path.exists():
         return None
     doc = json.loads(path.read_text())
     if doc.get("config") != _budget_config(exp.config):
