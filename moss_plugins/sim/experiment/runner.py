@@ -351,14 +351,18 @@ def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: s
         task = bar.add_task("", total=len(jobs))
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
             futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
-            for fut in as_completed(futures):
-                name = futures[fut]
-                try:
-                    results[name] = fut.result()
-                except Exception as exc:  # one failed job must not lose the others' work
-                    results[name] = exc
-                    console.print(f"[red]{what} job {name} failed:[/] {type(exc).__name__}: {exc}")
-                bar.update(task, advance=1, description=name)
+            try:
+                for fut in as_completed(futures):
+                    name = futures[fut]
+                    try:
+                        results[name] = fut.result()
+                    except Exception as exc:  # one failed job must not lose the others' work
+                        results[name] = exc
+                        console.print(f"[red]{what} job {name} failed:[/] {type(exc).__name__}: {exc}")
+                    bar.update(task, advance=1, description=name)
+            except BaseException:  # stopped (Ctrl-C): the queued jobs do not start; a re-run resumes
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     return results
 
 
