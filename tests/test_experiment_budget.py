@@ -32,13 +32,20 @@ def test_stop_step_is_where_the_smoothed_curve_stops_improving():
     assert not more and 0 < step < STEPS[-1]
     s = budget_.smoothed(losses, w)
     i = STEPS.index(step)
-    assert s[i + 1: i + 1 + w].min() > (1 - x) * s[i]  # flat from here on
+    assert s[i + 1:].min() > (1 - x) * s[i]  # no later point is > x better
     for j in range(1, i):  # and every earlier point still had a > x improvement ahead
-        assert s[j + 1: j + 1 + w].min() <= (1 - x) * s[j]
+        assert s[j + 1:].min() <= (1 - x) * s[j]
     # scale-free (a relative threshold), later for a slower curve, earlier for a looser threshold
     assert budget_.stop_step(STEPS, plateau(scale=7.0), w, x) == (step, False)
     assert budget_.stop_step(STEPS, plateau(rate=600.0), w, x)[0] > step
     assert budget_.stop_step(STEPS, losses, w, 0.1)[0] < step
+
+
+def test_a_plateau_before_a_fall_is_not_a_stop():
+    """Flat for the first 6 evaluations (warmup, say), then falling by half: the stop is after the fall."""
+    losses = [1.0 if s <= 250 else 0.5 + 0.5 * np.exp(-(s - 250) / 100) for s in STEPS]
+    step, more = budget_.stop_step(STEPS, losses, 3, 0.02)
+    assert not more and step > 250 and budget_.smoothed(losses, 3)[STEPS.index(step)] < 0.6
 
 
 def test_stop_step_flags_a_curve_that_never_flattens_and_never_returns_zero():

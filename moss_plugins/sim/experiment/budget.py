@@ -6,10 +6,16 @@ the validation split every run of the experiment uses and record their curves
 
     S_i  = mean(L_{i-w+1} .. L_i)           trailing mean over w evaluations (w = ``window``)
     stop = the first evaluation step s_i (i >= 1: at least one evaluation interval, never
-           0 steps) at which none of the next w evaluations improves the smoothed loss by
-           more than x (``min_improvement``, relative):
-           min(S_{i+1} .. S_{i+w}) > (1 - x) * S_i
-           (the pilot's last step, flagged ``still_improving``, when there is none)
+           0 steps) after which no later evaluation of the pilot improves the smoothed loss
+           by more than x (``min_improvement``, relative):
+           min(S_{i+1} .. S_N) > (1 - x) * S_i
+           (the pilot's last step, flagged ``still_improving``, when even the last
+           evaluation improves by more than x)
+
+The look-ahead is the rest of the pilot, not a few evaluations: a curve that rests on a
+plateau (during warmup, say) and then falls again is not cut on the plateau.  In the first
+quick run a look-ahead of w = 3 evaluations stopped the base fine-tune pilot at 25 steps on
+such a plateau, 200 steps before its validation loss fell by a further 25 %.
 
 applied to
 
@@ -30,9 +36,9 @@ from typing import Any, Sequence
 import numpy as np
 
 FORMAT = "moss.budget/1"
-RULE = ("first validation step (after the first evaluation interval) after which the trailing mean of the last `window` evaluations does not improve "
-        "by more than `min_improvement` (relative) within the next `window` evaluations; the pilot's last step if "
-        "it always does")
+RULE = ("first validation step (after the first evaluation interval) after which the trailing mean of the last "
+        "`window` evaluations never improves by more than `min_improvement` (relative) for the rest of the pilot; "
+        "the pilot's last step if it still does")
 
 
 def smoothed(values: Sequence[float], window: int) -> np.ndarray:
@@ -52,8 +58,7 @@ def stop_step(steps: Sequence[int], losses: Sequence[float], window: int, min_im
         raise ValueError(f"window must be >= 1 and min_improvement in [0, 1), got {window} and {min_improvement}")
     s = smoothed(losses, window)
     for i in range(min(1, len(s) - 1), len(s) - 1):  # at least one evaluation interval: never 0 steps
-        ahead = s[i + 1: i + 1 + window]
-        if len(ahead) == window and ahead.min() > (1 - min_improvement) * s[i]:
+        if s[i + 1:].min() > (1 - min_improvement) * s[i]:
             return int(steps[i]), False
     return int(steps[-1]), True
 

@@ -262,7 +262,9 @@ def finetune_overrides(cfg: dict[str, Any], v: Variant, seed: int, init: Path, s
 
 def _budget_config(cfg: dict[str, Any]) -> dict[str, Any]:
     """What the budget depends on: a budget.json chosen under other settings is refused."""
-    return {"budget": cfg["budget"], "tasks": cfg["tasks"], "collect": cfg["collect"],
+    from moss_plugins.sim.experiment.budget import RULE
+
+    return {"rule": RULE, "budget": cfg["budget"], "tasks": cfg["tasks"], "collect": cfg["collect"],
             "pretrain_lr": float(cfg.get("pretrain", {}).get("lr", 1e-3)),
             "experts": {e: cfg["experts"][e]["recipe"] for e in sorted(cfg["experts"])}}
 
