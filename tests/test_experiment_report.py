@@ -220,3 +220,14 @@ def test_bars_at_zero_and_full_success_plot(tmp_path):
     rows += [EvalResult("moss", "gr00t_n15", t, s, k, 50) for t, k in (("A", 0), ("B", 50), ("C", 49)) for s in (0, 1)]
     paths = write_report(rows, tmp_path, reference="base")
     assert paths["plot"].read_bytes()[:4] == b"\x89PNG"
+
+
+def test_decision_table_when_the_reference_row_reached_no_decision():
+    """A base that never placed the block (all timeouts) has nothing to test against: no p, no error."""
+    from moss_plugins.sim.experiment.tables import decision_table
+
+    rows = [EvalResult("base", "g", "SortByWeight", 0, 0, 10, {"timeout": 10}),
+            EvalResult("moss", "g", "SortByWeight", 0, 3, 10, {"wrong_side": 1, "timeout": 6})]
+    md = decision_table(rows, {"task": "SortByWeight", "wrong": "wrong_side", "reference": ["base"]})
+    assert "| base | — | 0 / 0 |" in md and "| moss | — | 3 / 4 | 75.0" in md
+    assert "Holm-corrected over 0 rows" in md

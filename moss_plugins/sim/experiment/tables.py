@@ -103,10 +103,11 @@ def decision_table(rows, decision: dict[str, Any]) -> str:
     tests = []
     for k in keys:
         ref = ref_of.get(expert_of[k[0]])
-        if ref is None or k == (ref, "") or not sum(counts[k]):
-            continue
+        ref_counts = counts.get((ref, ""), [0, 0])
+        if ref is None or k == (ref, "") or not sum(counts[k]) or not sum(ref_counts):
+            continue  # nothing to test where either row reached no decision
         right, n = counts[k][0], sum(counts[k])
-        tests.append((k, fisher_exact(right, n, counts[(ref, "")][0], sum(counts[(ref, "")]))))
+        tests.append((k, fisher_exact(right, n, ref_counts[0], sum(ref_counts))))
     adjusted = dict(zip([k for k, _ in tests], holm([p for _, p in tests])[0])) if tests else {}
     ref = " / ".join(f"`{v}`" for v in ref_of.values())
     lines = [f"## Decision accuracy on {task} (the hidden variable's decision)\n",
