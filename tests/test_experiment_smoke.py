@@ -53,6 +53,7 @@ def test_every_phase_writes_its_files(run):
     assert set(timings) == {"collect", "budget", "pretrain", "finetune", "evaluate", "report"}
 
 
+@pytest.mark.slow
 def test_budget_phase_fixes_the_steps_every_run_then_trains_with(run):
     out, _ = run
     budget = json.loads((out / "budget.json").read_text())
