@@ -25,15 +25,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
 from moss_core.data.lerobot import LeRobotDataset
-
-if TYPE_CHECKING:
-    from moss_core.recipe.runner import Prepared
 
 VALIDATION = "validation.jsonl"
 VALIDATION_SEED = 0x7A11D  # the split and the validation noise: constants, not the training seed
@@ -108,8 +105,11 @@ def read_gates(model: torch.nn.Module) -> dict[str, list[float]] | None:
 
 
 @torch.no_grad()
-def evaluate(prep: "Prepared", frames: np.ndarray, batch_of_rows, lambda_phy: float) -> dict[str, Any]:
+def evaluate(prep: Any, frames: np.ndarray, batch_of_rows, lambda_phy: float) -> dict[str, Any]:
     """The validation record of the model's current weights on ``frames`` (held-out rows).
+
+    prep: the runner's ``Prepared`` run (its ``model``; this module does not import the runner,
+    which imports it).
 
     batch_of_rows(rows [b]) -> the normalised batch on the run's device, every sensor present."""
     model = prep.model
