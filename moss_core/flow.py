@@ -45,17 +45,55 @@ class FlowConvention:
         return [(1.0 - k / num_steps, -1.0 / num_steps) for k in range(num_steps)]
 
     def integrate(self, velocity: Callable[[float, dict[str, Tensor]], dict[str, Tensor]],
-                  x: dict[str, Tensor], num_steps: int) -> dict[str, Tensor]:
+                  x: dict[str, Tensor], num_steps: int, prefix: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
         """The one denoising loop: Euler from noise to data over ``schedule(num_steps)``.
 
         x: named noisy samples at the noise end ({"action": A [B, H, A], m: [B, H, d], ...});
         velocity(tau_k, x) -> velocities for some of those names; each named sample takes
         x += dt * v (a name without a velocity is carried unchanged) -> the samples at the
-        data end."""
+        data end.
+
+        prefix: {name: P [B, k, d]} hard inpainting (real-time chunking, Black et al. 2025): the
+        first k rows and d features of x[name] are known (e.g. the committed, not yet executed
+        actions A_{t:t+k}).  Before every velocity call they are set to the interpolation of P with
+        the sample's own starting noise eps at tau_k, and at the end to P itself, so the free rows
+        are integrated consistent with the known ones.  k = 0 (or no prefix) is plain sampling, op
+        for op."""
+        known = self._known_prefix(x, prefix)
         for tau_k, dt in self.schedule(num_steps):
+            x = self._inpaint(x, known, tau_k)
             v = velocity(tau_k, x)
             x = {**x, **{k: x[k] + dt * v[k].to(x[k].dtype) for k in v}}
-        return x
+        return self._inpaint(x, known, self.clean_time)
+
+    def _known_prefix(self, x: dict[str, Tensor], prefix: dict[str, Tensor] | None) -> dict[str, tuple[Tensor, Tensor]]:
+        """{name: (P [B, k, d], eps [B, k, d])} for every non-empty prefix, checked against x."""
+        known = {}
+        for name, p in (prefix or {}).items():
+            if name not in x:
+                raise KeyError(f"prefix names '{name}', not a sample; samples: {', '.join(x)}")
+            target = x[name]
+            if p.dim() != 3 or p.shape[0] != target.shape[0] or p.shape[1] > target.shape[1] or p.shape[2] > target.shape[2]:
+                raise ValueError(f"prefix '{name}' must be [B, k, d] with B = {target.shape[0]}, k <= {target.shape[1]}, "
+                                 f"d <= {target.shape[2]}; got {list(p.shape)}")
+            if p.shape[1] == 0:
+                continue
+            k, d = p.shape[1], p.shape[2]
+            known[name] = (p.to(target.dtype), target[:, :k, :d].clone())
+        return known
+
+    def _inpaint(self, x: dict[str, Tensor], known: dict[str, tuple[Tensor, Tensor]], tau_k: float) -> dict[str, Tensor]:
+        """x with the known rows set to interpolate(P, eps, tau_k) (P itself at the clean end)."""
+        if not known:
+            return x
+        out = dict(x)
+        for name, (p, eps) in known.items():
+            k, d = p.shape[1], p.shape[2]
+            tau = torch.full((p.shape[0],), tau_k, dtype=p.dtype, device=p.device)
+            filled = out[name].clone()
+            filled[:, :k, :d] = p if tau_k == self.clean_time else self.interpolate(p, eps, tau)
+            out[name] = filled
+        return out
 
     @property
     def clean_time(self) -> float:

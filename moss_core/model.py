@@ -365,10 +365,15 @@ class MossModel(nn.Module):
     # -- inference ---------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, batch: dict[str, Any], generator: torch.Generator | None = None,
-               num_steps: int | None = None, capture: bool = False, cache_static: bool = True) -> SampleOutput:
+               num_steps: int | None = None, capture: bool = False, cache_static: bool = True,
+               prefix_actions: Tensor | None = None) -> SampleOutput:
         """Euler integration of actions and physical futures together, in the expert's time
         convention; static members' (pi0 prefix) K/V are computed once and reused
-        (``cache_static=False`` recomputes them every step, for benchmarks)."""
+        (``cache_static=False`` recomputes them every step, for benchmarks).
+
+        prefix_actions [B, k, A] (normalised): the chunk's first k actions are known, e.g. the
+        committed actions of the previous chunk; they are inpainted at every integration step
+        (``FlowConvention.integrate(prefix=)``, real-time chunking) and returned as given."""
         state = batch["observation.state"]
         B, dev, dt_ = state.shape[0], state.device, state.dtype
         H, ecfg = self.config.horizon, self.expert.config
@@ -391,7 +396,8 @@ class MossModel(nn.Module):
                 attn = res.attention if attn is None else [a + b for a, b in zip(attn, res.attention)]
             return {ACTION: v_act, **v_phy}
 
-        out = self.flow.integrate(velocity, {ACTION: x, **fut}, n)
+        prefix = None if prefix_actions is None else {ACTION: prefix_actions.to(device=dev, dtype=dt_)}
+        out = self.flow.integrate(velocity, {ACTION: x, **fut}, n, prefix=prefix)
         if attn is not None:
             attn = [a / n for a in attn]
         return SampleOutput(out[ACTION][..., : self.config.action_dim], {m: out[m] for m in fut}, attn, self.member_names)

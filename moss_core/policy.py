@@ -171,11 +171,24 @@ class MossPolicy:
         return {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, Any], dead: Iterable[str] = ()) -> PolicyOutput:
+    def predict_action(self, obs: Mapping[str, Any], dead: Iterable[str] = (), prefix: Any = None) -> PolicyOutput:
+        """One chunk [H, A] for ``obs``.  ``prefix`` [k, A] (un-normalised, k <= H): actions already
+        committed for the next k steps (the previous chunk's, not yet executed); the chunk is
+        inpainted from them (real-time chunking) and starts with them.  None or k = 0: plain sampling."""
+        prefix_actions = None
+        if prefix is not None:
+            p = np.asarray(prefix, dtype=np.float32)
+            A = int(self.model.config.action_dim)
+            if p.ndim != 2 or p.shape[1] != A or len(p) > self.horizon or not np.isfinite(p).all():
+                raise ObservationError(f"prefix must be finite [k, {A}] actions with k <= {self.horizon}, "
+                                       f"got shape {list(p.shape)}")
+            if len(p):
+                prefix_actions = self.normalizer.normalize_key("action", torch.from_numpy(p))[None].to(self.device)
         batch = self.build_batch(obs, dead)
         if self.noise == "episode":
             self._generator.manual_seed(self._episode_seed)  # the same x_0 at every re-plan
-        s = self.model.sample(batch, generator=self._generator, num_steps=self.num_steps, capture=self.capture)
+        s = self.model.sample(batch, generator=self._generator, num_steps=self.num_steps, capture=self.capture,
+                              prefix_actions=prefix_actions)
         actions = self.normalizer.unnormalize_key("action", s.actions.float())[0]
         futures = {}
         for m, f in (s.futures or {}).items():

@@ -83,3 +83,22 @@ def test_nan_stats_are_refused_naming_key_and_file(tmp_path):
     assert not (tmp_path / "run").exists()
     with pytest.raises(DatasetError, match="'action' std holds -1"):
         Normalizer({"action": {"mean": [0.0], "std": [-1.0], "min": [0.0], "max": [1.0]}}, {"action": "mean_std"})
+
+
+def test_prefix_inpainting_keeps_committed_actions_and_an_empty_prefix_changes_nothing(setup):
+    """pi0's noise_at_one flow: no prefix (or k = 0) samples exactly as before; a prefix comes back
+    as the chunk's first k actions (un-normalised); a malformed prefix is one error naming it."""
+    ds, out = setup
+    policy = MossPolicy.from_checkpoint(out)
+    obs = obs_at(ds, 3)
+    policy.reset(seed=5)
+    plain = policy.predict_action(obs).actions
+    policy.reset(seed=5)
+    assert np.array_equal(policy.predict_action(obs, prefix=np.zeros((0, plain.shape[1]), np.float32)).actions, plain)
+    committed = plain[1:3] + 0.25
+    policy.reset(seed=5)
+    got = policy.predict_action(obs, prefix=committed).actions
+    np.testing.assert_allclose(got[:2], committed, rtol=1e-5, atol=1e-5)
+    assert got.shape == plain.shape
+    with pytest.raises(ObservationError, match="prefix must be finite"):
+        policy.predict_action(obs, prefix=np.zeros((2, plain.shape[1] + 1), np.float32))

@@ -178,3 +178,36 @@ def test_gripper_commands_inside_the_dead_band_hold():
         assert not np.allclose(before, after)
     finally:
         env.close()
+
+
+def test_inpainting_executor_hands_the_policy_the_committed_actions():
+    """With inpaint=k, each re-plan's committed() is the next k actions the last chunk planned, and
+    an inpainting policy (its chunk starts with them) executes every committed action as planned."""
+    H, n, k, steps = 8, 3, 2, 40
+    rng = np.random.default_rng(3)
+    executor = ChunkExecutor(n, inpaint=k)
+    executor.reset()
+    assert executor.committed() is None  # nothing planned yet
+    executed, planned_for = [], {}
+    for t in range(steps):
+        if executor.needs_plan():
+            prefix = executor.committed()
+            if t == 0:
+                assert prefix is None
+            else:
+                assert prefix.shape == (k, 7)
+                assert np.array_equal(prefix, np.stack([planned_for[t + i] for i in range(k)]))
+            fresh = rng.normal(size=(H, 7)).astype(np.float32)
+            chunk = fresh if prefix is None else np.concatenate([prefix, fresh[len(prefix):]])
+            executor.add_chunk(chunk)
+            planned_for.update({t + i: chunk[i] for i in range(H)})
+        executed.append(executor.next_action())
+        assert np.array_equal(executed[-1], planned_for[t])
+    assert ChunkExecutor(n).committed() is None  # no inpainting: no prefix
+
+
+def test_inpainting_settings_are_checked():
+    with pytest.raises(ValueError, match="inpaint must be an int >= 0"):
+        ChunkExecutor(2, inpaint=-1)
+    with pytest.raises(ValueError, match="inpaint=2 needs ensemble=1"):
+        ChunkExecutor(1, ensemble=4, inpaint=2)

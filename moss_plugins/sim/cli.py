@@ -96,6 +96,8 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
         ensemble: int = typer.Option(1, "--ensemble", help="temporal ensembling: average the last N chunks' "
                                      "actions for each step (1 = plain chunk execution)"),
+        inpaint: int = typer.Option(0, "--inpaint", help="real-time chunking: keep the next K actions the last "
+                                    "chunk committed to and inpaint the new chunk from them (0 = off)"),
         noise: Optional[str] = typer.Option(None, "--noise", help="sampling noise: 'call' (new at every re-plan) "
                                             "or 'episode' (one x_0 per episode); default: the policy's"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
@@ -135,7 +137,7 @@ def register(app: typer.Typer) -> None:
             with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                modalities=modality, workers=workers, on_episode=tick, rerun=rerun,
-                               ensemble=ensemble, noise=noise)
+                               ensemble=ensemble, noise=noise, inpaint=inpaint)
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")

@@ -38,12 +38,14 @@ EVAL_SEED = 1000
 
 def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[str] = (),
                 zero: Sequence[str] = (), on_step: Callable[[int, dict, Any], None] | None = None,
-                ensemble: int = 1, ensemble_decay: float = 0.01) -> dict[str, Any]:
+                ensemble: int = 1, ensemble_decay: float = 0.01, inpaint: int = 0) -> dict[str, Any]:
     """One closed-loop episode -> {"seed", "success", "failure", "failure_kind", "hidden", "steps",
     "progress", "stalled_at", "plans"}.
 
     Re-plans every ``n_action_steps``; ``ensemble`` > 1 averages the last chunks' predictions for
-    each step (temporal ensembling, see moss_plugins.sim.execution).  on_step(step, obs,
+    each step (temporal ensembling, see moss_plugins.sim.execution); ``inpaint`` > 0 keeps that many
+    committed actions of the last chunk at each re-plan and has the policy inpaint the new chunk
+    from them (real-time chunking; ``policy.predict_action(obs, dead=, prefix=)``).  on_step(step, obs,
     prediction) sees every frame as the env returned it (before any sensor is silenced);
     ``prediction`` is the policy's output at re-planning steps, else None."""
     from moss_plugins.sim.execution import ChunkExecutor
@@ -55,7 +57,7 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
     # frames executed between re-plans still enter the policy's past windows (they hold consecutive
     # frames m_{t-H+1..t}, as in training): via observe(), else MossPolicy.build_batch()
     observe = getattr(policy, "observe", None) or getattr(policy, "build_batch", None)
-    executor = ChunkExecutor(n_action_steps, ensemble, ensemble_decay)
+    executor = ChunkExecutor(n_action_steps, ensemble, ensemble_decay, inpaint)
 
     def frame_of(obs):
         frame = {k: (np.zeros_like(v) if k in blank else v) for k, v in obs.items()}
@@ -71,7 +73,9 @@ def run_episode(env, policy, seed: int, n_action_steps: int = 8, dead: Sequence[
     while True:
         prediction = None
         if executor.needs_plan():
-            prediction = policy.predict_action(frame_of(obs), dead=tuple(dead))
+            committed = executor.committed()
+            extra = {} if committed is None else {"prefix": committed}
+            prediction = policy.predict_action(frame_of(obs), dead=tuple(dead), **extra)
             executor.add_chunk(prediction.actions)
             plans += 1
         elif observe is not None:
@@ -182,7 +186,7 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
              dead: Iterable[str] = (), zero: Iterable[str] = (), modalities: Sequence[str] = (),
              workers: int = 1, on_episode: Callable[[int, dict], None] | None = None,
              rerun: str | Path | None = None, torch_threads: int | None = 1, ensemble: int = 1,
-             ensemble_decay: float = 0.01, noise: str | None = None) -> dict[str, Any]:
+             ensemble_decay: float = 0.01, noise: str | None = None, inpaint: int = 0) -> dict[str, Any]:
     """Run ``episodes`` episodes (seeds seed..seed+episodes-1) -> summary dict (JSON-able).
 
     policy:    a MossPolicy-like object, or a checkpoint path (loaded here first, so a broken
@@ -192,7 +196,7 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
                result counts like any other.
     torch_threads: intra-op threads while evaluating in this process (None: leave torch as it is);
                workers always use 1.
-    n_action_steps, ensemble, ensemble_decay: how chunks are executed (moss_plugins.sim.execution).
+    n_action_steps, ensemble, ensemble_decay, inpaint: how chunks are executed (moss_plugins.sim.execution).
     noise:     MossPolicy's sampling-noise mode ("call" draws new noise at every re-plan, "episode"
                reuses one x_0 per episode), None keeps the policy's.
     on_episode(i, record) is called as each episode finishes (progress bars).
@@ -208,10 +212,10 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
         raise ValueError(f"workers must be a positive int, got {workers}")
     from moss_plugins.sim.execution import ChunkExecutor
 
-    ChunkExecutor(n_action_steps, ensemble, ensemble_decay)  # bad settings fail before any episode runs
+    ChunkExecutor(n_action_steps, ensemble, ensemble_decay, inpaint)  # bad settings fail before any episode runs
     if noise is not None and noise not in ("call", "episode"):
         raise ValueError(f"noise must be 'call' or 'episode' (or None: the policy's own), got {noise!r}")
-    execution = {"ensemble": ensemble, "ensemble_decay": ensemble_decay}
+    execution = {"ensemble": ensemble, "ensemble_decay": ensemble_decay, "inpaint": inpaint}
     dead, zero = tuple(dead), tuple(zero)
     policy = _load(policy, noise)  # in the parent: a broken checkpoint fails here, once, with its own message
     from moss_plugins.sim.recording import policy_env_kwargs
@@ -240,7 +244,7 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
         torch.set_num_threads(threads)
     ordered = [records[i] for i in range(episodes)]
     return summarize(task, ordered, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
-                     modalities=list(env_kwargs["modalities"]), ensemble=ensemble, ensemble_decay=ensemble_decay,
+                     modalities=list(env_kwargs["modalities"]), ensemble=ensemble, ensemble_decay=ensemble_decay, inpaint=inpaint,
                      noise=getattr(policy, "noise", None))
 
 

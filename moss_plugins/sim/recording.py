@@ -41,7 +41,7 @@ def make_recording_env(task: str, render: bool = True, **env_kwargs):
 
 def run_recorded_episode(env, policy, seed: int, path: str | Path, n_action_steps: int = 8,
                          dead: Sequence[str] = (), zero: Sequence[str] = (), ensemble: int = 1,
-                         ensemble_decay: float = 0.01) -> dict:
+                         ensemble_decay: float = 0.01, inpaint: int = 0) -> dict:
     """One closed-loop episode of ``policy`` (a MossPolicy) on ``env``, recorded while it runs.
 
     -> run_episode's record plus "path".  This *is* the evaluated episode: ``moss eval --rerun``
@@ -63,7 +63,7 @@ def run_recorded_episode(env, policy, seed: int, path: str | Path, n_action_step
 
     try:
         result = run_episode(env, policy, seed, n_action_steps, dead, zero, on_step=on_step, ensemble=ensemble,
-                             ensemble_decay=ensemble_decay)
+                             ensemble_decay=ensemble_decay, inpaint=inpaint)
         if result["success"]:
             recorder.log_event(result["steps"], "success")
         else:
