@@ -211,3 +211,4 @@ def test_inpainting_settings_are_checked():
         ChunkExecutor(2, inpaint=-1)
     with pytest.raises(ValueError, match="inpaint=2 needs ensemble=1"):
         ChunkExecutor(1, ensemble=4, inpaint=2)
+

@@ -50,8 +50,9 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
-        action_noise: float = typer.Option(0.0, "--action-noise", help="std of the noise on the executed "
-                                           "translation (action units); the stored action is the expert's correction"),
+        action_noise: Optional[float] = typer.Option(None, "--action-noise", help="std of the noise on the executed "
+                                           "translation (action units); the stored action is the expert's correction; "
+                                           "default: the task's (0.1 SortByWeight, FragileGrasp; 0 BoardWipe)"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
@@ -59,7 +60,7 @@ def register(app: typer.Typer) -> None:
         _check_task(task)
         if episodes <= 0:
             fail(f"--episodes must be a positive int, got {episodes}")
-        if action_noise < 0:
+        if action_noise is not None and action_noise < 0:
             fail(f"--action-noise must be >= 0, got {action_noise}")
         from moss_plugins.sim.collect import collect
 

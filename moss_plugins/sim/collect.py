@@ -43,15 +43,18 @@ def dataset_features(env: MossSimEnv) -> dict[str, dict[str, Any]]:
 
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bool = False, render: bool = False,
             modalities: Sequence[str] = (), keep_failures: bool = False,
-            on_episode: Callable[[int, dict], None] | None = None, action_noise: float = 0.0) -> dict[str, Any]:
+            on_episode: Callable[[int, dict], None] | None = None, action_noise: float | None = None) -> dict[str, Any]:
     """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}.
 
     ``action_noise`` > 0: noise-injected demonstrations (demonstrators.run_expert): the executed
-    translation is perturbed, the stored action is the expert's corrective one."""
+    translation is perturbed, the stored action is the expert's corrective one; None: the task's
+    ``demo_action_noise`` (0.1 on SortByWeight and FragileGrasp, 0 on BoardWipe)."""
     from moss_core.data.lerobot import LeRobotWriter
 
     from moss_plugins.sim.demonstrators import run_expert
 
+    if action_noise is None:
+        action_noise = make_task(task).demo_action_noise  # unknown task -> KeyError listing the known ones
     make_task(task)
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes}")

@@ -57,6 +57,10 @@ class Task:
     # The failure reasons a wrong guess of the hidden value produces (what the blind expert fails
     # by); every other failure, ``timeout`` in every task, is an execution failure.
     decision_failures: frozenset[str] = frozenset()
+    # std of the DART noise on the demonstrations' executed translation (action units, 1 = 3 cm),
+    # what ``moss collect`` uses unless told otherwise: the imitator sees states off the expert's
+    # path, labelled with the expert's correction
+    demo_action_noise: float = 0.0
 
     def __init__(self) -> None:
         self.rng = np.random.default_rng(0)
@@ -170,6 +174,7 @@ class SortByWeight(Task):
     ZONE_RADIUS = 0.06
     phases = ("reached", "grasped", "lifted", "placed")
     decision_failures = frozenset({"wrong_side"})
+    demo_action_noise = 0.1
     LIFTED = 0.03  # m above its resting height
 
     def build_objects(self, env):
@@ -280,6 +285,7 @@ class FragileGrasp(Task):
     phases = ("reached", "closed", "lifted")
     # squeezing to the other size's grip cracks a large egg or lets a small one slip
     decision_failures = frozenset({"broken", "dropped"})
+    demo_action_noise = 0.1
     LIFTED = 0.03  # m above its resting height
 
     def build_objects(self, env):
@@ -363,6 +369,7 @@ class BoardWipe(Task):
     MIN_N, MAX_N = 3.0, 40.0  # control-step mean contact force (N)
     phases = ("reached", "touched", "wiped")  # wiped: at least one mark (all of them is success)
     decision_failures = frozenset({"too_much_force", "marks_left"})
+    demo_action_noise = 0.0  # z noise while pressing breaks the force band (40 % of noisy attempts failed)
     SUSTAIN = 3  # control steps above MAX_N that fail the episode (a touch-down spike is tolerated)
     # compliant in z only (robosuite's default kp): with kp=1500 the task-space inertia makes the
     # arm ~6e4 N/m stiff in z, so a 1 mm press error would already exceed MAX_N; stiff in x, y so
