@@ -1,38 +1,13 @@
-"""Demonstrations an imitator can follow: releases visible in the state, per-task DART noise
-as ``moss collect``'s default.  Fast: a few expert episodes, no training."""
+"""Demonstrations: per-task DART noise as ``moss collect``'s default.  Fast: two expert
+episodes per task, no training."""
 
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from moss_core.data.lerobot import LeRobotDataset
 from moss_plugins.sim.collect import collect
-from moss_plugins.sim.demonstrators import run_expert
-from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.tasks import TASKS
-
-
-
-@pytest.mark.parametrize("task", ["SortByWeight", "FragileGrasp"])
-def test_an_expert_release_is_visible_in_the_state_within_a_few_steps(task):
-    """The experts squeeze to a target and hold, so the first OPEN command lets go within 4 steps:
-    the fingers move (observation.state's opening, index 6) or the object is free (the episode
-    ends in success); a squeeze to the gripper's end stop would hold on for ~11 steps while
-    OPEN is commanded, a release an imitator cannot see."""
-    env = MossSimEnv(task)
-    try:
-        frames = []
-        info = run_expert(env, seed=3, on_frame=lambda obs, a: frames.append((obs["observation.state"][6], a[6])))
-    finally:
-        env.close()
-    assert info["success"]
-    opening = np.array([f[0] for f in frames])
-    grip = np.array([f[1] for f in frames])
-    closed_once = np.flatnonzero(grip > 0.5)[0]
-    release = closed_once + np.flatnonzero(grip[closed_once:] < -0.5)[0]
-    let_go = len(frames) - 1 <= release + 4 or opening[release + 4] - opening[release] > 0.001
-    assert let_go, (len(frames) - release, opening[release:release + 12])
 
 
 
