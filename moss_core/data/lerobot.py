@@ -41,7 +41,6 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
-import io
 import json
 import math
 import os
@@ -52,9 +51,16 @@ from typing import Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from moss_core.data.cells import (
+    DatasetError,
+    arrow_type,
+    column_to_numpy,
+    decode_image,
+    encode_png,
+    fixed_list_array,
+)
 from moss_core.io import atomic_path, atomic_write_bytes
 
 CODEBASE_VERSION = "v3.0"
@@ -77,13 +83,6 @@ LOCK_FILE = ".moss-writer.lock"
 STATS_DIGEST = "moss_stats_sha256"  # info.json key: digest of the meta/stats.json it commits
 
 
-class DatasetError(ValueError):
-    """A dataset that is missing, malformed or disagrees with what was asked; names the key."""
-
-
-# ---------------------------------------------------------------------------------------------
-# small helpers
-# ---------------------------------------------------------------------------------------------
 def _json_bytes(obj: Any) -> bytes:
     return (json.dumps(obj, indent=2) + "\n").encode()
 
@@ -167,7 +166,7 @@ def _episode_rows(root: Path) -> list[tuple[Path, list[dict[str, Any]]]]:
     return out
 
 
-def _normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+def normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """Check dtype/shape of every user feature; returns {key: {dtype, shape(list), names}}."""
     out: dict[str, dict[str, Any]] = {}
     for key, ft in features.items():
@@ -189,88 +188,6 @@ def _normalise_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, 
             raise DatasetError(f"feature '{key}': image shape must be [height, width, channels], got {shape}")
         out[key] = {"dtype": dtype, "shape": shape, "names": ft.get("names")}
     return out
-
-
-def _arrow_type(ft: Mapping[str, Any]) -> pa.DataType:
-    if ft["dtype"] == "image":
-        return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    t = pa.from_numpy_dtype(np.dtype(ft["dtype"]))
-    shape = list(ft["shape"])
-    if shape == [1]:
-        return t
-    for s in reversed(shape):
-        t = pa.list_(t, s)
-    return t
-
-
-def _fixed_list_array(values: np.ndarray, shape: list[int]) -> pa.Array:
-    """values [N, *shape] -> nested fixed-size-list array of length N (scalar column for [1])."""
-    n = values.shape[0]
-    if list(shape) == [1]:
-        return pa.array(values.reshape(n))
-    arr: pa.Array = pa.array(values.reshape(-1))
-    for s in reversed(shape):
-        arr = pa.FixedSizeListArray.from_arrays(arr, s)
-    return arr
-
-
-def _encode_png(img: np.ndarray) -> bytes:
-    from PIL import Image
-
-    if img.dtype != np.uint8:
-        raise DatasetError(f"image frames must be uint8 [h, w, c], got {img.dtype}")
-    buf = io.BytesIO()
-    Image.fromarray(img[..., 0] if img.shape[-1] == 1 else img).save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
-
-
-def _decode_image(cell: Mapping[str, Any] | None, root: Path) -> np.ndarray:
-    from PIL import Image
-
-    if cell is None:
-        raise DatasetError("image cell is null")
-    data = cell.get("bytes")
-    if data is None:
-        path = cell.get("path")
-        if not path:
-            raise DatasetError("image cell has neither bytes nor path")
-        data = (root / path).read_bytes()
-    img = np.asarray(Image.open(io.BytesIO(data)))
-    return img[..., None] if img.ndim == 2 else img
-
-
-def column_to_numpy(col: pa.ChunkedArray | pa.Array, shape: list[int], key: str = "?") -> np.ndarray:
-    """A numeric parquet column (scalar, list, fixed-size list, nested) -> array [N, *shape]."""
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    if isinstance(arr.type, pa.ExtensionType):
-        arr = arr.storage
-    n = len(arr)
-    rows = np.arange(n)  # the dataset row of each element at the current nesting level
-    level = 0
-    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
-        if arr.null_count:
-            raise DatasetError(f"column '{key}' holds {arr.null_count} null lists")
-        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
-        if level < len(shape):
-            wrong = np.flatnonzero(lengths != shape[level])
-            if wrong.size:
-                r = int(rows[wrong[0]])
-                raise DatasetError(f"column '{key}': row {r} holds {int(lengths[wrong[0]])} values where info.json "
-                                   f"declares shape {list(shape)} ({len(np.unique(rows[wrong]))} bad rows)")
-        rows = np.repeat(rows, lengths)
-        arr = arr.flatten()
-        level += 1
-    if arr.null_count:
-        raise DatasetError(f"column '{key}' holds {arr.null_count} null values")
-    values = np.array(arr.to_numpy(zero_copy_only=False))  # writable copy, owned by numpy
-    size = int(np.prod(shape))
-    if values.size != n * size:
-        per_row = values.size / max(n, 1)
-        raise DatasetError(
-            f"column '{key}': info.json declares shape {list(shape)} ({size} values per frame), "
-            f"the parquet holds {per_row:g} per frame"
-        )
-    return values.reshape(n, *shape)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,7 +275,7 @@ class LeRobotWriter:
                                                   file_index=self._file_index % CHUNKS_SIZE)
         self._data_commit: contextlib.AbstractContextManager[Path] | None = None  # atomic_path of the data file
         self._schema = pa.schema(
-            [(k, _arrow_type(ft)) for k, ft in self.features.items()]
+            [(k, arrow_type(ft)) for k, ft in self.features.items()]
             + [("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
                ("index", pa.int64()), ("task_index", pa.int64())]
         )
@@ -376,7 +293,7 @@ class LeRobotWriter:
                check_finite: bool = True) -> "LeRobotWriter":
         """Open ``root`` for writing.  An existing dataset needs ``append=True`` and the same schema."""
         root = Path(root)
-        feats = _normalise_features(features)
+        feats = normalise_features(features)
         lock = WriterLock(root)  # before reading anything: the committed state cannot move under us
         try:
             return cls._open_locked(root, fps, robot_type, feats, append, check_finite, lock)
@@ -486,10 +403,10 @@ class LeRobotWriter:
         for k, ft in self.features.items():
             values = np.stack([f[k] for f in self._frames])  # [n, *shape]
             if ft["dtype"] == "image":
-                columns[k] = pa.array([{"bytes": _encode_png(img), "path": None} for img in values],
-                                      type=_arrow_type(ft))
+                columns[k] = pa.array([{"bytes": encode_png(img), "path": None} for img in values],
+                                      type=arrow_type(ft))
             else:
-                columns[k] = _fixed_list_array(values, ft["shape"])
+                columns[k] = fixed_list_array(values, ft["shape"])
             if ft["dtype"] != "bool":
                 ep_stats[k] = _stats_of(ft, values)
         frame_index = np.arange(n, dtype=np.int64)
@@ -707,15 +624,18 @@ def _check_episode_bounds(root: Path, episodes: list[dict[str, Any]], index: np.
 class LeRobotDataset:
     """A LeRobot v3.0 dataset in memory: numeric features as numpy, images decoded on demand.
 
-    ``keys`` limits what is loaded (default: every feature).  Attributes:
+    ``keys`` limits what is loaded (default: every feature); ``mapped`` names keys (among them)
+    that are memory-mapped instead of loaded (``moss_core.data.mapped``: large per-frame
+    columns such as cached VLM features or camera frames; never read into memory whole).  Attributes:
         features  {key: {dtype, shape, names}} from info.json (default columns excluded)
-        arrays    {key: np.ndarray [N, *shape]} numeric features of all frames
+        arrays    {key: np.ndarray [N, *shape]} numeric features of all frames (not the mapped ones)
+        mapped    {key: MappedColumn | MappedImages}: ``frames(key, rows)`` / ``image(key, i)`` read them
         episode_index, frame_index, task_index  [N] int64
         episodes  list of per-episode dicts (episode_index, length, from/to, tasks, meta columns)
         tasks     list[str] by task_index;  stats {key: {mean, std, min, max, count}}
     """
 
-    def __init__(self, root: str | Path, keys: list[str] | None = None):
+    def __init__(self, root: str | Path, keys: list[str] | None = None, mapped: list[str] | tuple[str, ...] = ()):
         self.root = Path(root)
         info_path = self.root / "meta/info.json"
         if not info_path.exists():
@@ -736,6 +656,9 @@ class LeRobotDataset:
             load = list(keys)
         else:
             load = list(self.features)
+        outside = [k for k in mapped if k not in load]
+        if outside:
+            raise DatasetError(f"{self.root}: mapped feature {outside[0]!r} is not among the loaded keys")
         for k in load:
             if self.features[k]["dtype"] == "video":
                 raise DatasetError(
@@ -756,8 +679,9 @@ class LeRobotDataset:
         # data files referenced by those episodes
         files = sorted({(int(r.get("data/chunk_index", 0)), int(r.get("data/file_index", 0))) for r in ep_rows})
         template = self.info.get("data_path", DATA_PATH)
-        columns = [k for k in load] + ["index", "episode_index", "frame_index", "task_index"]
+        columns = [k for k in load if k not in mapped] + ["index", "episode_index", "frame_index", "task_index"]
         tables = []
+        paths = []
         for c, f in files:
             path = self.root / template.format(chunk_index=c, file_index=f, episode_chunk=c, episode_index=f)
             if not path.exists():
@@ -767,10 +691,11 @@ class LeRobotDataset:
             except (pa.ArrowException, OSError) as exc:
                 raise DatasetError(f"{self.root}: {path.relative_to(self.root)} is corrupt or unreadable "
                                    f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
-            absent = [k for k in columns if k not in schema_names]
+            absent = [k for k in columns + list(mapped) if k not in schema_names]
             if absent:
                 raise DatasetError(f"{path.relative_to(self.root)}: column {absent[0]!r} declared in info.json is missing")
             tables.append(read_parquet(path, self.root, columns=columns))
+            paths.append(path)
         table = pa.concat_tables(tables) if tables else None
         n_total = int(self.info["total_frames"])
         if table is not None:
@@ -794,9 +719,15 @@ class LeRobotDataset:
         self.task_index = empty if table is None else table.column("task_index").to_numpy().astype(np.int64)
         self.arrays: dict[str, np.ndarray] = {}
         self._images: dict[str, pa.ChunkedArray] = {}
+        self.mapped: dict[str, Any] = {}
+        if mapped and table is not None:
+            from moss_core.data.mapped import map_feature
+
+            for k in mapped:
+                self.mapped[k] = map_feature(self.root, k, self.features[k], paths, self.num_frames)
         for k in load:
             ft = self.features[k]
-            if table is None:
+            if table is None or k in self.mapped:
                 continue
             if ft["dtype"] == "image":
                 self._images[k] = table.column(k)
@@ -821,11 +752,22 @@ class LeRobotDataset:
         """[E, 2] int64 (dataset_from_index, dataset_to_index) per episode, in episode order."""
         return np.array([[e["dataset_from_index"], e["dataset_to_index"]] for e in self.episodes], dtype=np.int64).reshape(-1, 2)
 
+    def frames(self, key: str, rows: np.ndarray) -> np.ndarray:
+        """Numeric feature ``key`` at dataset rows ``rows`` [B] -> [B, *shape], loaded or memory-mapped."""
+        if key in self.mapped and self.features[key]["dtype"] != "image":
+            return self.mapped[key][rows]
+        if key not in self.arrays:
+            raise DatasetError(f"no numeric feature '{key}' loaded; loaded: "
+                               f"{', '.join(sorted([*self.arrays, *self.mapped])) or '(none)'}")
+        return self.arrays[key][rows]
+
     def image(self, key: str, index: int) -> np.ndarray:
         """Frame ``index`` of image feature ``key`` -> uint8 [h, w, c]."""
+        if key in self.mapped:
+            return self.mapped[key].image(int(index))
         if key not in self._images:
             raise DatasetError(f"no image feature '{key}' loaded; loaded images: {', '.join(sorted(self._images)) or '(none)'}")
-        return _decode_image(self._images[key][int(index)].as_py(), self.root)
+        return decode_image(self._images[key][int(index)].as_py(), self.root)
 
     def task(self, index: int) -> str:
         return self.tasks[int(self.task_index[int(index)])]
