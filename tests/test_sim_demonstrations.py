@@ -4,6 +4,7 @@ episodes per task, no training."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from moss_core.data.lerobot import LeRobotDataset
 from moss_plugins.sim.collect import collect
@@ -11,6 +12,7 @@ from moss_plugins.sim.tasks import TASKS
 
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_collect_defaults_to_each_tasks_demo_noise(tmp_path):
     """No action_noise: the task's demo_action_noise; a noise-free task records exactly the clean
     demonstration, a noisy one records other states than the clean one from the same seed."""
