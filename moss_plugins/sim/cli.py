@@ -50,8 +50,9 @@ def register(app: typer.Typer) -> None:
         render: bool = typer.Option(False, "--render", help="also store observation.images.agentview"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality to record"),
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
-        action_noise: float = typer.Option(0.0, "--action-noise", help="std of the noise on the executed "
-                                           "translation (action units); the stored action is the expert's correction"),
+        action_noise: Optional[float] = typer.Option(None, "--action-noise", help="std of the noise on the executed "
+                                           "translation (action units); the stored action is the expert's correction; "
+                                           "default: the task's (0.1 SortByWeight, FragileGrasp; 0 BoardWipe)"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
@@ -59,7 +60,7 @@ def register(app: typer.Typer) -> None:
         _check_task(task)
         if episodes <= 0:
             fail(f"--episodes must be a positive int, got {episodes}")
-        if action_noise < 0:
+        if action_noise is not None and action_noise < 0:
             fail(f"--action-noise must be >= 0, got {action_noise}")
         from moss_plugins.sim.collect import collect
 
@@ -96,6 +97,8 @@ def register(app: typer.Typer) -> None:
         workers: int = typer.Option(1, "--workers", help="parallel env processes"),
         ensemble: int = typer.Option(1, "--ensemble", help="temporal ensembling: average the last N chunks' "
                                      "actions for each step (1 = plain chunk execution)"),
+        inpaint: int = typer.Option(0, "--inpaint", help="real-time chunking: keep the next K actions the last "
+                                    "chunk committed to and inpaint the new chunk from them (0 = off)"),
         noise: Optional[str] = typer.Option(None, "--noise", help="sampling noise: 'call' (new at every re-plan) "
                                             "or 'episode' (one x_0 per episode); default: the policy's"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
@@ -135,7 +138,7 @@ def register(app: typer.Typer) -> None:
             with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                modalities=modality, workers=workers, on_episode=tick, rerun=rerun,
-                               ensemble=ensemble, noise=noise)
+                               ensemble=ensemble, noise=noise, inpaint=inpaint)
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")
