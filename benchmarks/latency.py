@@ -117,7 +117,7 @@ def cases_for(args) -> list[Case]:
     if not args.no_full:
         for expert in args.experts:
             for n in (0, 2):
-                for fused in ([False] if n < 2 else [False, True]):
+                for fused in ([False] if n < 2 else [p == "fused" for p in args.full_paths]):
                     out.append(Case(expert, "full", 1, n, fused, False))
     return out
 
@@ -147,6 +147,9 @@ def main() -> None:
     ap.add_argument("--streams", default="0,1,2,3,4")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--no-full", action="store_true")
+    ap.add_argument("--full-paths", default="loop,fused",
+                    help="paths of the full-size +2 case (each full-size model is built at once: loop and fused "
+                         "together need ~20 GB for gr00t_n15)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/latency.json"))
     args = ap.parse_args()
     if args.quick:
@@ -155,6 +158,9 @@ def main() -> None:
     args.experts = args.experts.split(",")
     args.batches = [int(b) for b in args.batches.split(",")]
     args.streams = [int(n) for n in args.streams.split(",")]
+    args.full_paths = [p for p in args.full_paths.split(",") if p]
+    if not args.full_paths or set(args.full_paths) - {"loop", "fused"}:
+        ap.error(f"--full-paths takes loop and/or fused, got {','.join(args.full_paths) or 'nothing'}")
     console = Console(width=None if os.isatty(1) else 170)
     load = os.getloadavg()[0]
     if load > 0.5:

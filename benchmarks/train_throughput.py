@@ -7,8 +7,8 @@
 1. Samples/s of stage 1 (expert frozen, L_phy) and stage 2 (all, L_act + lambda_phy L_phy)
    of each recipe on a synthetic robosuite_panda dataset (tactile + torque + 12-d
    environment state), through the real runner, in one process and in two DDP processes
-   (``torchrun --nproc_per_node 2``, gloo, each rank one thread and the recipe's batch per
-   rank: samples/s counts both ranks).  steps/s is read back from metrics.jsonl, the first
+   (``torchrun --nproc_per_node 2``, gloo, each rank one thread; the recipe's ``batch_size`` is
+   the global batch, split over the ranks, so samples/s = batch_size x steps/s either way).  steps/s is read back from metrics.jsonl, the first
    logged interval (warm-up) dropped.
 2. The memory of one training step at full size for both experts, batch 32, both stages:
    parameters, gradients (trainable parameters only), AdamW state (two fp32 moments per
@@ -45,30 +45,30 @@ def overrides(steps: int, threads: int) -> list[str]:
             f"cpu_threads={threads}", "device=cpu"]
 
 
-def rates(run: Path, batch: int, world: int) -> dict[str, float]:
+def rates(run: Path, batch: int) -> dict[str, float]:
+    """Samples/s per stage: the global batch (the runner splits it over the ranks) x steps/s."""
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
     out = {}
     for stage in ("stage1", "stage2"):
         r = [m["steps_per_s"] for m in lines if m.get("stage") == stage and "steps_per_s" in m][1:]
-        out[stage] = batch * world * sum(r) / len(r) if r else float("nan")
+        out[stage] = batch * sum(r) / len(r) if r else float("nan")
     return out
 
 
 def throughput(recipe: str, data: Path, work: Path, steps: int, threads: int, world: int) -> dict:
-    from moss_core.recipe import load_recipe, train
+    from moss_core.recipe import load_recipe
 
     rec = load_recipe(recipe)
     run = work / f"{recipe}-{world}"
-    if world == 1:
-        train(recipe, data, run, overrides(steps, threads))
-    else:
-        cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={world}", "--master_port=29517",
-               "-m", "moss_core.cli", "train", recipe, *overrides(steps, threads), "--data", str(data),
-               "--out", str(run), "--quiet"]
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-        subprocess.run(cmd, check=True, env=env)
-    return {"recipe": recipe, "processes": world, "batch_per_process": rec.batch_size,
-            **{f"{k}_samples_per_s": v for k, v in rates(run, rec.batch_size, world).items()}}
+    # one process and DDP are measured the same way: a fresh `moss train` process per rank
+    launcher = ([sys.executable] if world == 1 else
+                [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={world}", "--master_port=29517"])
+    cmd = [*launcher, "-m", "moss_core.cli", "train", recipe, *overrides(steps, threads), "--data", str(data),
+           "--out", str(run), "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    subprocess.run(cmd, check=True, env=env)
+    return {"recipe": recipe, "processes": world, "batch_per_process": rec.batch_size // world,
+            **{f"{k}_samples_per_s": v for k, v in rates(run, rec.batch_size).items()}}
 
 
 # -- memory of one step ---------------------------------------------------------------------------
