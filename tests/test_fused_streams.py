@@ -167,7 +167,7 @@ def test_torch_compile_runs_both_paths(expert):
 
 
 # -- FLOP counting (moss_core.build_table) ----------------------------------------------------------
-@pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
+@pytest.mark.parametrize("expert", ["gr00t_n15", pytest.param("pi0", marks=pytest.mark.slow)])
 def test_flop_split_is_the_same_on_real_and_meta_tensors_and_adds_up(expert):
     from moss_core.builder import build_from_config
     from moss_core.build_table import count_flops

@@ -17,6 +17,7 @@ from moss_plugins.sim.demonstrators import make_expert
 runner = CliRunner()
 
 
+@pytest.mark.slow  # robosuite episodes; the inner loop keeps test_sim_env's expert episodes
 def test_collect_writes_a_readable_dataset(tmp_path):
     out = tmp_path / "sort"
     res = runner.invoke(app, ["collect", "--task", "SortByWeight", "--episodes", "1", "--out", str(out), "--seed", "4"])
@@ -80,6 +81,7 @@ class ExpertChunkPolicy:
         return SimpleNamespace(actions=np.repeat(a[None], self.horizon, axis=0), futures={}, attention=None)
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_evaluate_runs_chunks_and_reports(monkeypatch):
     import moss_plugins.sim.env as env_mod
 
