@@ -17,6 +17,7 @@ from moss_core.builder import build_policy, example_batch
 from moss_core.model import MossConfig, MossModel
 from moss_core.model_files import load_model, save_model
 from moss_core.read_gate import open_relu
+from moss_core.recipe.runner import set_trainable
 
 EXPERTS = ["gr00t_n15", "pi0"]
 MODALITIES = {1: ("torque",), 2: ("tactile", "torque"), 3: ("tactile", "torque", "wrench")}
@@ -127,12 +128,7 @@ def test_read_gates_get_gradients_and_open_in_training(expert):
 def train_steps(model: MossModel, steps: int, train_expert: bool, lr: float = 1e-3) -> None:
     """AdamW on L (or L_phy with the expert frozen), gates held closed (requires_grad False)."""
     model.train()
-    for p in model.parameters():
-        p.requires_grad_(True)
-    for p in model.expert_parameters():
-        p.requires_grad_(train_expert)
-    for p in model.backbone_parameters():
-        p.requires_grad_(False)
+    set_trainable(model, train_expert, train_backbone=False)  # the runner's own stage freezing
     for s in model.streams.values():
         s.gate.alpha.requires_grad_(False)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=1e-2)
