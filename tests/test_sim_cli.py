@@ -24,7 +24,7 @@ def test_collect_writes_a_readable_dataset(tmp_path):
     assert res.exit_code == 0, res.output
     ds = LeRobotDataset(out)
     assert len(ds.episodes) == 1
-    for key, dim in (("observation.state", 9), ("observation.environment_state", 10), ("action", 7),
+    for key, dim in (("observation.state", 10), ("observation.environment_state", 10), ("action", 7),
                      ("observation.tactile", 30), ("observation.torque", 7), ("observation.wrench", 6)):
         assert ds.arrays[key].shape[1:] == (dim,), key
     assert ds.tasks == ["put the block on the left if it is light and on the right if it is heavy"]
@@ -74,7 +74,7 @@ class ExpertChunkPolicy:
     def predict_action(self, obs, dead=()):
         self.calls += 1
         self.dead_seen.append(tuple(dead))
-        assert isinstance(obs["task"], str) and obs["observation.state"].shape == (9,)
+        assert isinstance(obs["task"], str) and obs["observation.state"].shape == (10,)
         if "torque" in dead:
             assert not obs["observation.torque"].any()  # a dead sensor reads zero
         a = self.expert.act(obs)

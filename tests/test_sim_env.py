@@ -46,6 +46,31 @@ def test_hidden_value_is_not_in_environment_state(env):
     assert np.abs(obs_a["observation.environment_state"][2:7] - obs_b["observation.environment_state"][2:7]).max() < 2e-3
 
 
+def test_state_tells_releasing_from_holding():
+    """After a long CLOSE on the block the finger target sits past the contact, so the first OPEN
+    steps leave the opening unchanged; the last gripper command in the state (channel 9, after the
+    dead band) shows the release at once, and reads the command the gripper acted on."""
+    env = MossSimEnv("SortByWeight")
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs["observation.state"][9] == 0.0  # no command yet
+        expert = make_expert(env, seed=0)
+        expert.reset()
+        while expert.i < 3:  # down to the block and through the 11-step close
+            obs, *_ = env.step(expert.act(obs))
+        for _ in range(15):  # keep squeezing: the finger target runs to its end stop
+            obs, *_ = env.step(np.r_[np.zeros(6), 1.0])
+        held = obs["observation.state"]
+        assert held[9] == 1.0
+        obs, *_ = env.step(np.r_[np.zeros(6), -0.8])  # an OPEN past the dead band
+        assert obs["observation.state"][9] == -1.0
+        assert abs(obs["observation.state"][6] - held[6]) < 1e-4  # the opening has not moved yet
+        obs, *_ = env.step(np.r_[np.zeros(6), 0.3])  # inside the dead band: hold
+        assert obs["observation.state"][9] == 0.0
+    finally:
+        env.close()
+
+
 @pytest.mark.slow  # robosuite episodes
 def test_blind_expert_fails_when_it_guesses_wrong():
     env = MossSimEnv("SortByWeight")

@@ -20,7 +20,8 @@ import numpy as np
 from moss_plugins.sim.env import ACTION_DIM, EMBODIMENT, STATE_DIM, MossSimEnv, make_task
 from moss_plugins.sim.tasks import ENV_STATE_DIM
 
-STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_rx", "eef_ry", "eef_rz", "gripper_opening", "finger1_vel", "finger2_vel"]
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_rx", "eef_ry", "eef_rz", "gripper_opening", "finger1_vel", "finger2_vel",
+               "last_gripper_command"]
 ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 ENV_STATE_NAMES = ["obj_x", "obj_y", "obj_z", "obj_qx", "obj_qy", "obj_qz", "obj_qw", "eef_minus_obj_x",
                    "eef_minus_obj_y", "eef_minus_obj_z"]

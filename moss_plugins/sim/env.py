@@ -4,8 +4,9 @@ robosuite's own GymWrapper fails gymnasium's ``check_env`` (metadata None, horiz
 termination), so this class speaks gymnasium directly.
 
 Observation (a ``spaces.Dict``; all float32 unless noted):
-    observation.state              [9]  eef position (3), eef orientation as axis-angle relative to HOME_MAT (3),
-                                        gripper opening (1), finger joint velocities (2)
+    observation.state              [10] eef position (3), eef orientation as axis-angle relative to HOME_MAT (3),
+                                        gripper opening (1), finger joint velocities (2), the last executed
+                                        gripper command after the dead band (1: -1 open, 0 hold, +1 close)
     observation.environment_state  [10] visible scene features: object position (3),
                                         quaternion xyzw (4), eef minus object (3); never the hidden value
     observation.<modality>         [d]  one per sensor adapter (tactile 30, torque 7, wrench 6, ...)
@@ -24,11 +25,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from moss_plugins.sim.scene import MossTableEnv
+from moss_plugins.sim.scene import MossTableEnv, gripper_command
 from moss_plugins.sim.sensors.adapter import SensorAdapterError, build_adapter, call_adapter, check_reading, saturate
 from moss_plugins.sim.tasks import ENV_STATE_DIM, TASKS, Task
 
-STATE_DIM = 9
+STATE_DIM = 10
 ACTION_DIM = 7
 EMBODIMENT = "robosuite_panda"
 HOME_MAT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # gripper pointing down, fingers along y
@@ -51,7 +52,7 @@ def make_task(name: str) -> Task:
 def resolve_embodiment(embodiment=EMBODIMENT):
     """An EmbodimentSpec (name, TOML path or spec) that this env can simulate.
 
-    It must be of family "robosuite" with the Panda's action [7] and state [9]; its sensors may
+    It must be of family "robosuite" with the Panda's action [7] and state [10]; its sensors may
     differ from ``robosuite_panda`` (a third-party modality with a robosuite adapter)."""
     from moss_core.builder import resolve_embodiment as resolve
 
@@ -109,6 +110,7 @@ class MossSimEnv(gym.Env):
         self.fps = self.sim_env.control_freq
         self.horizon = self.task.horizon
         self._t = 0
+        self._grip = 0.0  # last executed gripper command (-1, 0, +1); 0 before the first step
         self._last_image = None
 
     @property
@@ -124,7 +126,10 @@ class MossSimEnv(gym.Env):
         # orientation relative to the gripper-down home pose: near 0 and continuous (the absolute
         # axis-angle of a downward gripper sits at |angle| ~ pi, where it flips sign)
         rel = quat2axisangle(mat2quat(HOME_MAT.T @ env.eef_mat))
-        return np.concatenate([env.eef_pos, rel, [q[0] - q[1]], env.gripper_qvel()]).astype(np.float32)
+        # The gripper integrates its command into a finger target that runs on past a contact, so the
+        # opening alone cannot tell "releasing" from "still holding" for the ~10 steps an OPEN takes to
+        # move pressed fingers; the last command can.  It is the policy's own output, no hidden value.
+        return np.concatenate([env.eef_pos, rel, [q[0] - q[1]], env.gripper_qvel(), [self._grip]]).astype(np.float32)
 
     def _observe(self, rs_obs: dict | None) -> dict:
         obs = {
@@ -154,12 +159,14 @@ class MossSimEnv(gym.Env):
         for name, adapter in self.sensors.items():
             call_adapter(name, adapter.reset)  # also drops what the reset's settling substeps accumulated
         self._t = 0
+        self._grip = 0.0
         self.task.reset_progress()
         return self._observe(rs_obs), self._info(self.task.status(self.sim_env))
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
         rs_obs, _, _, _ = self.sim_env.step(action)
+        self._grip = float(gripper_command(action[6]))
         self._t += 1
         self.task.step_update(self.sim_env)
         self.task.update_progress(self.sim_env)

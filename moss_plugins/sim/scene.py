@@ -29,6 +29,12 @@ OSC_MAX_DELTA = (0.03, 0.03, 0.03, 0.2, 0.2, 0.2)  # m and rad per control step 
 GRIP_DEADBAND = 0.5  # |gripper command| below this holds the fingers' target
 
 
+def gripper_command(action):
+    """The ternary command the gripper acts on: +1 closes, -1 opens, 0 holds (|action| < GRIP_DEADBAND)."""
+    action = np.asarray(action, dtype=float)
+    return np.where(np.abs(action) >= GRIP_DEADBAND, np.sign(action), 0.0)
+
+
 class FinePandaGripper(PandaGripper):
     """Panda gripper whose command moves 0.1 of its range per control step (stock: 0.2),
 
@@ -43,8 +49,7 @@ class FinePandaGripper(PandaGripper):
         return 0.1
 
     def format_action(self, action):
-        action = np.asarray(action, dtype=float)
-        return super().format_action(np.where(np.abs(action) >= GRIP_DEADBAND, np.sign(action), 0.0))
+        return super().format_action(gripper_command(action))
 
 
 GRIPPER_MAPPING.setdefault("FinePandaGripper", FinePandaGripper)
