@@ -27,7 +27,7 @@ from moss_core.features import (
 
 FEATURES = {
     "observation.images.agentview": {"dtype": "image", "shape": [24, 32, 3], "names": None},
-    "observation.state": {"dtype": "float32", "shape": [9], "names": None},
+    "observation.state": {"dtype": "float32", "shape": [10], "names": None},
     "action": {"dtype": "float32", "shape": [7], "names": None},
 }
 TASKS = ["lift the cube", "wipe the board"]
@@ -42,7 +42,7 @@ def write_dataset(root, sessions=(2, 1), frames=5, seed=0):
             for _ in range(n_episodes):
                 for _ in range(frames):
                     w.add_frame({"observation.images.agentview": rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
-                                 "observation.state": rng.normal(size=9).astype(np.float32),
+                                 "observation.state": rng.normal(size=10).astype(np.float32),
                                  "action": rng.normal(size=7).astype(np.float32)}, TASKS[episode % 2])
                 w.save_episode()
                 episode += 1

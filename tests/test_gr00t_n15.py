@@ -28,7 +28,7 @@ CFG = {
     "input_embedding_dim": 32,
     "max_num_embodiments": 3,
     "max_seq_len": 20,
-    "max_state_dim": 9,
+    "max_state_dim": 10,
     "num_inference_timesteps": 4,
     "num_target_vision_tokens": 32,
     "num_timestep_buckets": 1000,
@@ -193,7 +193,7 @@ def test_lerobot_prefix_and_shape_inference(weights, tmp_path):
     cfg, state, report = GR00T_N15.read_checkpoint(tmp_path, head_dim=8, vl_head_dim=12)
     assert report.prefix == "_groot_model." and report.config_source == "shapes"
     assert (cfg.num_layers, cfg.num_heads, cfg.head_dim, cfg.vl_layers, cfg.vl_heads) == (4, 4, 8, 2, 2)
-    assert (cfg.cond_dim, cfg.hidden_size, cfg.action_dim, cfg.state_dim, cfg.num_embodiments) == (24, 40, 7, 9, 3)
+    assert (cfg.cond_dim, cfg.hidden_size, cfg.action_dim, cfg.state_dim, cfg.num_embodiments) == (24, 40, 7, 10, 3)
     assert torch.equal(state["vlln.weight"], weights["action_head.vlln.weight"])
     with pytest.raises(CheckpointError, match="not a multiple of head_dim 7"):
         GR00T_N15.read_checkpoint(tmp_path, head_dim=7)

@@ -50,7 +50,7 @@ fps = 20.0
 dim = 7
 kind = "delta_ee_pose"
 [state]
-dim = 9
+dim = 10
 [sensors.torque]
 dim = 7
 [sensors.gap]

@@ -76,14 +76,14 @@ def test_one_stage_trains_everything_from_the_start(data, tmp_path):
 
 
 def nan_dataset(root):
-    feats = {"observation.state": {"dtype": "float32", "shape": [9]}, "action": {"dtype": "float32", "shape": [7]},
+    feats = {"observation.state": {"dtype": "float32", "shape": [10]}, "action": {"dtype": "float32", "shape": [7]},
              "observation.torque": {"dtype": "float32", "shape": [7]}, "observation.tactile": {"dtype": "float32", "shape": [30]}}
     w = LeRobotWriter.create(root, fps=20, robot_type="robosuite_panda", features=feats, check_finite=False)
     for e in range(2):
         for f in range(6):
             tq = np.zeros(7)
             tq[3] = np.nan if (e, f) == (1, 4) else 0.0
-            w.add_frame({"observation.state": np.zeros(9), "action": np.zeros(7), "observation.torque": tq,
+            w.add_frame({"observation.state": np.zeros(10), "action": np.zeros(7), "observation.torque": tq,
                          "observation.tactile": np.zeros(30)}, task="t")
         w.save_episode()
     w.close()
@@ -99,7 +99,7 @@ def test_bad_input_stops_before_training_and_keeps_existing_files(data, tmp_path
     if case == "missing_modality":
         extra, match, err = ["modalities=[\"tactile\", \"wrench\"]"], "no feature 'observation.wrench'", DatasetError
     elif case == "shape":
-        extra, match, err = ["embodiment=\"franka\""], r"'observation.state' has shape \[9\].*'franka' expects", DatasetError
+        extra, match, err = ["embodiment=\"franka\""], r"'observation.state' has shape \[10\].*'franka' expects", DatasetError
     elif case == "nan":
         root = nan_dataset(tmp_path / "nan")
         match, err = r"'observation.torque' at episode 1, frame 4", DatasetError

@@ -167,7 +167,7 @@ def test_pi0_whole_image_text_state_to_velocity_equals_reference(paligemma, chec
                                           "vision": {"num_heads": 2}, "cameras": list(CAMERAS),
                                           "max_tokens": MAX_TOKENS}).eval()
     g = torch.Generator().manual_seed(5)
-    state = torch.randn(2, 9, generator=g)  # robosuite_panda state; pi0 pads it to 12
+    state = torch.randn(2, 10, generator=g)  # robosuite_panda state; pi0 pads it to 12
     batch = {**frames(seed=4), "task": PROMPTS[2:], "observation.state": state}
     x_t = torch.randn(2, DIMS["horizon"], DIMS["action_dim"], generator=g)
     t = torch.tensor([0.25, 0.9])
@@ -176,7 +176,7 @@ def test_pi0_whole_image_text_state_to_velocity_equals_reference(paligemma, chec
     ids, text_mask = model.backbone.tokenize(PROMPTS[2:])
     prefix = transformers_prefix(paligemma, batch, ids)
     prefix_mask = torch.cat([torch.ones(2, prefix.shape[1] - MAX_TOKENS, dtype=torch.bool), text_mask], 1)
-    padded_state = torch.nn.functional.pad(state, (0, DIMS["state_dim"] - 9))
+    padded_state = torch.nn.functional.pad(state, (0, DIMS["state_dim"] - 10))
     theirs = ref.velocity(weights, DIMS, "model_language_model", prefix, prefix_mask, padded_state, x_t, t)
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
     # the prompt matters: another task string moves the velocity
@@ -286,7 +286,7 @@ def test_moss_features_stores_the_paligemma_prefix(checkpoint, tokenizer_model, 
     _, folder = checkpoint
     feats = {"observation.images.agentview": {"dtype": "image", "shape": [40, 40, 3]},
              "observation.images.wrist": {"dtype": "image", "shape": [24, 40, 3]},
-             "observation.state": {"dtype": "float32", "shape": [9]}, "action": {"dtype": "float32", "shape": [7]}}
+             "observation.state": {"dtype": "float32", "shape": [10]}, "action": {"dtype": "float32", "shape": [7]}}
     rng = np.random.default_rng(0)
     root = tmp_path / "data"
     with LeRobotWriter.create(root, 20, "robosuite_panda", feats) as w:

@@ -178,7 +178,7 @@ def test_train_with_paligemma_feeds_frames_and_keeps_stage1_frozen(checkpoint, t
     # predict_action on a fresh observation: the camera frames and the prompt reach the backbone
     policy = MossPolicy.from_checkpoint(out)
     rng = np.random.default_rng(7)
-    obs = {"observation.state": rng.normal(size=9).astype(np.float32), "task": "follow the signal",
+    obs = {"observation.state": rng.normal(size=10).astype(np.float32), "task": "follow the signal",
            "observation.tactile": rng.normal(size=reference.config.modality_dims[0]).astype(np.float32),
            "observation.torque": rng.normal(size=reference.config.modality_dims[1]).astype(np.float32)}
     for key, (h, w) in (("agentview", (84, 84)), ("wrist", (32, 32))):
