@@ -368,8 +368,11 @@ class MossModel(nn.Module):
                num_steps: int | None = None, capture: bool = False, cache_static: bool = True,
                prefix_actions: Tensor | None = None) -> SampleOutput:
         """Euler integration of actions and physical futures together, in the expert's time
-        convention; static members' (pi0 prefix) K/V are computed once and reused
-        (``cache_static=False`` recomputes them every step, for benchmarks).
+        convention.  What every denoising step of this call would recompute identically is
+        computed on the first step and reused: static members' K/V (pi0's prefix) and the
+        expert's ``sampling_context`` caches (GR00T: every cross block's K/V of h_t, expert and
+        streams, loop and fused path), both scoped to this call.  ``cache_static=False``
+        recomputes everything on every step, for benchmarks.
 
         prefix_actions [B, k, A] (normalised): the chunk's first k actions are known, e.g. the
         committed actions of the previous chunk; they are inpainted at every integration step
@@ -379,6 +382,8 @@ class MossModel(nn.Module):
         H, ecfg = self.config.horizon, self.expert.config
         n = num_steps or ecfg.num_inference_steps
         ctx = self.expert.observe(self.observation(batch))
+        if cache_static:
+            ctx = self.expert.sampling_context(ctx)
         x = torch.randn(B, H, ecfg.action_dim, generator=generator, device=dev, dtype=dt_)
         fut = {}
         if self.config.future_prediction:

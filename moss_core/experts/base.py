@@ -214,6 +214,14 @@ class ActionExpert(nn.Module):
         """The bare expert's members in mixture order (prefix members first)."""
         raise NotImplementedError
 
+    def sampling_context(self, ctx: Any) -> Any:
+        """The context of one sampling call's denoising steps, from ``observe``'s: an expert may
+        attach caches of what every step recomputes identically (GR00T N1.5: the cross blocks'
+        K/V of h_t, ``gr00t_n15.blocks.MemoryKV``).  Called once per ``sample()`` call, only when
+        it reuses work across steps (``MossModel.sample(cache_static=True)``), never in training.
+        Default: ctx unchanged."""
+        return ctx
+
     def mirror(self, dim: int, width: int | None = None) -> PhysicalMember:
         """A freshly initialised member with the action member's architecture (same depth,
         heads, head_dim, block kinds) for a physical signal of ``dim`` channels.
@@ -266,13 +274,13 @@ class ActionExpert(nn.Module):
                generator: torch.Generator | None = None) -> Tensor:
         """The bare expert's sampler: ``num_inference_steps`` Euler steps from noise [B, H, A]
         (drawn from ``generator`` when None) to actions [B, H, A], in the expert's own time
-        convention (``FlowConvention.integrate``); static members' K/V are computed on the
-        first step and reused."""
+        convention (``FlowConvention.integrate``); static members' K/V and the expert's
+        ``sampling_context`` caches are computed on the first step and reused."""
         cfg = self.config
         if noise is None:
             noise = torch.randn(obs.batch_size, cfg.horizon, cfg.action_dim, generator=generator,
                                 device=obs.features.device, dtype=torch.float32)
-        ctx = self.observe(obs)
+        ctx = self.sampling_context(self.observe(obs))
         cache: list[LayerKV | None] | None = None
 
         def velocity(tau_k: float, x: dict[str, Tensor]) -> dict[str, Tensor]:

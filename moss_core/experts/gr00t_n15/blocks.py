@@ -23,7 +23,9 @@ and is the identity in eval mode.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -35,6 +37,43 @@ from moss_core.experts.gr00t_n15.stacked import StackedDiTCrossBlock, StackedDiT
 
 
 # -- conditioning ------------------------------------------------------------------------------
+_KV = TypeVar("_KV")
+
+
+class MemoryKV:
+    """The cross-attention keys and values of h_t, one slot per cross block, for one
+    ``sample()`` call.
+
+    h_t (the cross-attention memory vl_embs) is the same at every denoising step of a call,
+    and so is every cross block's K = h_t W_k + b_k, V = h_t W_v + b_v ([B, S, N, H]; a stacked
+    form's [G*B, S, 2, N, H]): they are computed on the first step and reused on the others.
+
+    Scope: one observed context.  ``GR00T_N15.sampling_context`` attaches a fresh MemoryKV to
+    the context of one ``sample()`` call, so a new observation (a new h_t) never reads an old
+    slot, and no weight can change in between (the call runs under no_grad, nothing updates
+    weights inside it).  A slot also keeps the memory tensors it was computed from: a block
+    handed another memory recomputes.  Training never sees one: ``compute_loss`` uses
+    ``observe`` alone (memory_kv None: K/V computed on every pass, gradients as ever)."""
+
+    def __init__(self) -> None:
+        self._slots: dict[Hashable, tuple[tuple[Tensor, ...], Any]] = {}
+
+    def __repr__(self) -> str:  # constant: a member's conditioning signature (moss_core.fused) reads it
+        return "MemoryKV()"
+
+    def get(self, key: Hashable, memories: tuple[Tensor, ...], project: Callable[[], _KV]) -> _KV:
+        """The K/V of ``memories`` in slot ``key`` (who computes them: a block's id, a stacked
+        form's blocks' ids; ids of modules, which torch.compile can trace): ``project()`` on the
+        first call (and whenever the memories are other tensors than the slot's), the slot's
+        value on the others."""
+        slot = self._slots.get(key)
+        if slot is not None and len(slot[0]) == len(memories) and all(a is b for a, b in zip(slot[0], memories)):
+            return slot[1]
+        value = project()
+        self._slots[key] = (memories, value)
+        return value
+
+
 @dataclass
 class DiTCond:
     """What every DiT block of one member sees besides its tokens.
@@ -43,12 +82,15 @@ class DiTCond:
     memory:        [B, S, Dc] processed vision-language tokens vl_embs (cross-attention keys)
     memory_mask:   [B, S] bool, True = real token; None = attend to every token
     embodiment_id: [B] long (category-specific decoders)
+    memory_kv:     the cross blocks' K/V of ``memory`` kept across the denoising steps of one
+                   ``sample()`` call (``MemoryKV``); None = computed on every pass (training)
     """
 
     temb: Tensor
     memory: Tensor
     memory_mask: Tensor | None
     embodiment_id: Tensor | None = None
+    memory_kv: MemoryKV | None = None
 
 
 def key_bias(mask: Tensor | None, dtype: torch.dtype) -> Tensor | None:
@@ -136,8 +178,16 @@ class Attention(nn.Module):
 
     def project(self, x: Tensor, context: Tensor) -> MemberQKV:
         """x [B, T, D], context [B, S, Dk] -> q [B, T, N, H], k/v [B, S, N, H]"""
+        return MemberQKV(self.query(x), *self.keys_values(context))
+
+    def query(self, x: Tensor) -> Tensor:
+        """x [B, T, D] -> q [B, T, N, H]"""
+        return self.to_q(x).unflatten(-1, (self.heads, self.head_dim))
+
+    def keys_values(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """context [B, S, Dk] -> k, v [B, S, N, H]"""
         split = lambda y: y.unflatten(-1, (self.heads, self.head_dim))  # noqa: E731
-        return MemberQKV(split(self.to_q(x)), split(self.to_k(context)), split(self.to_v(context)))
+        return split(self.to_k(context)), split(self.to_v(context))
 
     def output(self, attn: Tensor) -> Tensor:
         """attn [B, T, N*H] -> [B, T, D]"""
@@ -245,10 +295,17 @@ class DiTCrossBlock(_DiTBlock):
 
     def forward(self, x: Tensor, cond: DiTCond) -> Tensor:
         """x [B, T, D], cond.memory [B, S, Dc] -> [B, T, D]"""
-        p = self.attn1.project(self.norm1(x, cond.temb), cond.memory)
-        q, k, v = (t.transpose(1, 2) for t in (p.q, p.k, p.v))
+        q = self.attn1.query(self.norm1(x, cond.temb))
+        q, k, v = (t.transpose(1, 2) for t in (q, *self.memory_keys_values(cond)))
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_bias(cond.memory_mask, q.dtype))
         return self._finish(x, out.transpose(1, 2).flatten(2))
+
+    def memory_keys_values(self, cond: DiTCond) -> tuple[Tensor, Tensor]:
+        """k, v [B, S, N, H] of h_t = cond.memory: projected once per ``sample()`` call when the
+        call keeps them (cond.memory_kv), else on every pass."""
+        if cond.memory_kv is None:
+            return self.attn1.keys_values(cond.memory)
+        return cond.memory_kv.get(id(self), (cond.memory,), lambda: self.attn1.keys_values(cond.memory))
 
 
 class DiTSelfBlock(_DiTBlock):

@@ -30,6 +30,7 @@ Differences from Isaac-GR00T, all off or equal by default for a released checkpo
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -39,7 +40,7 @@ from torch import Tensor, nn
 
 from moss_core.experts.base import ActionExpert, ActionMember, Member, MemberTokens, Observation, PhysicalMember
 from moss_core.experts.gr00t_n15 import conversion
-from moss_core.experts.gr00t_n15.blocks import DiT, DiTCond, SelfAttentionTransformer
+from moss_core.experts.gr00t_n15.blocks import DiT, DiTCond, MemoryKV, SelfAttentionTransformer
 from moss_core.experts.gr00t_n15.config import GR00TConfig
 from moss_core.flow import CLEAN_AT_ONE, flow_loss, sample_beta
 
@@ -119,13 +120,15 @@ class GR00TContext:
     """observe() output, shared by every member and every denoising step.
 
     vl_embs [B, S, Dc], vl_mask [B, S] bool (None: no masking), state_features [B, 1, D],
-    embodiment_id [B] long.
+    embodiment_id [B] long.  memory_kv: the cross blocks' K/V of vl_embs kept across the
+    denoising steps of one sample() call (``GR00T_N15.sampling_context``); None from observe().
     """
 
     vl_embs: Tensor
     vl_mask: Tensor | None
     state_features: Tensor
     embodiment_id: Tensor
+    memory_kv: MemoryKV | None = None
 
 
 def discretise(tau: Tensor, buckets: int) -> Tensor:
@@ -183,7 +186,7 @@ class GR00TActionMember(ActionMember):
         future = self.future_tokens.weight[None].expand(B, -1, -1)
         parts = [ctx.state_features, future] + ([extra] if extra is not None else []) + [a_emb]
         x = torch.cat(parts, dim=1)
-        cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id)
+        cond = DiTCond(self.model.timestep_encoder(t_disc), ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, ctx.memory_kv)
         T = x.shape[1]
         valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
         if extra is not None and extra_valid is not None:
@@ -241,7 +244,7 @@ class GR00TPhysicalMember(PhysicalMember):
         if tau is None:
             tau = torch.full((batch_size,), self.flow_clean_time, device=ctx.vl_embs.device)
         temb = self.model.timestep_encoder(self._t_disc(tau, batch_size))
-        return DiTCond(temb, ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id)
+        return DiTCond(temb, ctx.vl_embs, ctx.vl_mask, ctx.embodiment_id, ctx.memory_kv)
 
     def read_future(self, x: Tensor, tokens: MemberTokens) -> Tensor:
         """The future tokens' final hidden [B, H, D] -> after the output AdaLN [B, H, D]."""
@@ -339,6 +342,12 @@ class GR00T_N15(ActionExpert):
         if self.vlln is not None:
             h = self.vl_self_attention(self.vlln(h), mask)
         return GR00TContext(h, mask, self.state_encoder(state, ids), ids)
+
+    def sampling_context(self, ctx: GR00TContext) -> GR00TContext:
+        """ctx with a fresh ``MemoryKV``: every cross block (the action member's and each
+        stream's, loop or fused path) projects h_t to K/V on the call's first denoising step and
+        reuses them on the others."""
+        return dataclasses.replace(ctx, memory_kv=MemoryKV())
 
     def members(self) -> list[Member]:
         return [self.action]

@@ -7,7 +7,8 @@ with the group's tokens x [G, R, D] and each member's time embedding temb [B, D]
     h   = addcmul(shift, LN(x), 1 + scale)
     self block  (joint): q|k|v = baddbmm(b, h, W_qkv [G, D, 3NH])          one kernel for 3G projections
     cross block (local): q = baddbmm(b_q, h, W_q); k|v = baddbmm(b, h_t, W_kv) with h_t [B*S, Dc]
-                         shared by every member (GR00T's vl_embs), one SDPA over G*B batches
+                         shared by every member (GR00T's vl_embs), one SDPA over G*B batches;
+                         k|v once per sample() call when it keeps them (blocks.MemoryKV)
     x   = x + to_out(attn);  x = x + FF(LN(x))                               baddbmm, GELU-tanh, baddbmm
 
 which is ``DiTSelfBlock``/``DiTCrossBlock`` (blocks.py) member by member, up to float
@@ -86,29 +87,43 @@ class StackedDiTSelfBlock(_StackedDiT):
 
 
 class StackedDiTCrossBlock(_StackedDiT):
-    """G ``DiTCrossBlock``s: AdaLN, q by one baddbmm, k|v of the shared memory by another, one
-    SDPA over the G*B batches, then the shared finish."""
+    """G ``DiTCrossBlock``s: AdaLN, q by one baddbmm, k|v of the shared memory by another (once
+    per ``sample()`` call when the call keeps them, ``blocks.MemoryKV``), one SDPA over the G*B
+    batches, then the shared finish."""
 
     def forward(self, x: Tensor, group: FusedGroup) -> Tensor:
         p, G, B, T = self.params, group.G, group.B, group.T
         N, H = self.n_heads, self.head_dim
         h = self.adaln(x, group)
         q = stacked_linear(h, p.weight("q.W", lambda b: b.attn1.to_q.weight), p.bias("q.b", lambda b: b.attn1.to_q.bias))
-        memory, bias = self._memory(group)  # [G, B*S, Dc], [G*B, 1, 1, S] or None
-        kv = stacked_linear(memory, p.weight("kv.W", lambda b: torch.cat([b.attn1.to_k.weight, b.attn1.to_v.weight])),
-                            p.bias("kv.b", lambda b: torch.cat([b.attn1.to_k.bias, b.attn1.to_v.bias])))
-        S = kv.shape[1] // B
-        kv = kv.view(G * B, S, 2, N, H)
+        kv = self.memory_keys_values(group)  # [G*B, S, 2, N, H]
         out = F.scaled_dot_product_attention(q.view(G * B, T, N, H).transpose(1, 2), kv[:, :, 0].transpose(1, 2),
-                                             kv[:, :, 1].transpose(1, 2), attn_mask=bias)  # [G*B, N, T, H]
+                                             kv[:, :, 1].transpose(1, 2), attn_mask=self._key_bias(group))  # [G*B, N, T, H]
         return self.finish(x, out.transpose(1, 2).reshape(G, B * T, N * H), group)
 
+    def memory_keys_values(self, group: FusedGroup) -> Tensor:
+        """k|v [G*B, S, 2, N, H] of the members' memory h_t: projected once per ``sample()`` call
+        when every member's conditioning carries the call's ``MemoryKV``, else on every pass."""
+        cache = group.conds[0].memory_kv
+        if cache is None or any(c.memory_kv is not cache for c in group.conds):
+            return self._project_memory(group)
+        key = ("stacked", *(id(b) for b in self.params.blocks))  # these G blocks, as one form
+        return cache.get(key, tuple(c.memory for c in group.conds), lambda: self._project_memory(group))
+
+    def _project_memory(self, group: FusedGroup) -> Tensor:
+        """k|v = baddbmm(b_kv, h_t [G, B*S, Dc], W_kv [G, Dc, 2NH]) -> [G*B, S, 2, N, H]."""
+        p = self.params
+        memory = self._memory(group)
+        kv = stacked_linear(memory, p.weight("kv.W", lambda b: torch.cat([b.attn1.to_k.weight, b.attn1.to_v.weight])),
+                            p.bias("kv.b", lambda b: torch.cat([b.attn1.to_k.bias, b.attn1.to_v.bias])))
+        return kv.view(group.G * group.B, kv.shape[1] // group.B, 2, self.n_heads, self.head_dim)
+
     @staticmethod
-    def _memory(group: FusedGroup) -> tuple[Tensor, Tensor | None]:
+    def _memory(group: FusedGroup) -> Tensor:
         """Once per pass: the members' memory h_t as [G, B*S, Dc] (shared: an expanded view, no
-        copy) and its key bias [G*B, 1, 1, S] (None: attend to every token)."""
-        hit = group.memo.get("memory")
-        if hit is None:
+        copy)."""
+        memory = group.memo.get("memory")
+        if memory is None:
             mems = [c.memory for c in group.conds]
             first = mems[0]
             B, S, Dc = first.shape
@@ -116,11 +131,19 @@ class StackedDiTCrossBlock(_StackedDiT):
                 memory = first.reshape(1, B * S, Dc).expand(group.G, B * S, Dc)
             else:
                 memory = torch.stack(mems).view(group.G, B * S, Dc)
+            group.memo["memory"] = memory
+        return memory
+
+    @staticmethod
+    def _key_bias(group: FusedGroup) -> Tensor | None:
+        """Once per pass: the memory's key bias [G*B, 1, 1, S] (None: attend to every token)."""
+        if "key_bias" not in group.memo:
             masks = [c.memory_mask for c in group.conds]
             bias = None
             if masks[0] is not None:
-                mask = torch.stack(masks).view(group.G * B, S)
+                first = group.conds[0].memory
+                mask = torch.stack(masks).view(group.G * group.B, -1)
                 bias = torch.zeros(mask.shape, dtype=first.dtype, device=first.device)
                 bias = bias.masked_fill(~mask, torch.finfo(first.dtype).min)[:, None, None, :]
-            hit = group.memo["memory"] = (memory, bias)
-        return hit
+            group.memo["key_bias"] = bias
+        return group.memo["key_bias"]
