@@ -194,15 +194,15 @@ def test_flops_saved_are_the_kv_projections_of_the_later_steps(fused):
 @pytest.mark.parametrize("fused", [False, True], ids=["loop", "fused"])
 def test_compiled_velocity_with_the_cache_equals_eager(fused):
     torch._dynamo.reset()
-    model = build(2, fused)
-    batch = batch_for(model, batch_size=1)
-    eager = sample(model, batch, False)
+    model, twin = build(2, fused), build(2, fused)  # same seed: the same weights
+    first, second = batch_for(model, batch_size=1), batch_for(model, seed=10, batch_size=1)
+    # compiled first, on a model that never ran: what the cache keys on is created inside the graph
     # fullgraph: a cache lookup that torch.compile cannot trace fails here, not silently in eager
     model.velocity = torch.compile(model.velocity, backend="aot_eager", fullgraph=True)
     try:
-        assert_same_sample(sample(model, batch, True), eager)
-        assert_same_sample(sample(model, batch_for(model, seed=10, batch_size=1), True),
-                           sample(build(2, fused), batch_for(model, seed=10, batch_size=1), False))
+        compiled = [sample(model, b, True) for b in (first, second)]
     finally:
         del model.velocity
         torch._dynamo.reset()
+    for c, b in zip(compiled, (first, second)):
+        assert_same_sample(c, sample(twin, b, False))
