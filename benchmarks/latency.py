@@ -20,6 +20,14 @@ numbers from a busy machine are not worth publishing.
 On CUDA (when present) the same cases run under bf16 autocast, timed with synchronisation.
 --quick: both experts, batch 1, 0, 2 and 4 streams, eager, 5 repeats, no full size (a check
 that the script works, not a measurement).
+
+--kv-flops [--streams 0,1,2] [--no-full] [--kv-tokens 256]: times nothing; counts the FLOPs of
+one ``sample()`` (batch 1, observe + every denoising step) of gr00t_n15 with the memory K/V
+cache (the cross blocks' K/V of h_t projected once per call, gr00t_n15.blocks.MemoryKV) and
+without it (``cache_static=False``), at small and full size, for h_t from the ``lowdim``
+backbone (what the latency cases run: a few tokens) and a VLM-sized h_t of ``--kv-tokens``
+tokens (the ``cached`` backbone).  The models are built on the meta device (no memory, no
+arithmetic), so the full size costs seconds, not its 20 GB.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ from pathlib import Path
 import torch
 from rich.console import Console
 from rich.table import Table
+from torch.utils.flop_counter import FlopCounterMode
 
 from moss_core.builder import build_policy, example_batch, resolve_embodiment
 from moss_core.io import atomic_write_json
@@ -122,6 +131,47 @@ def cases_for(args) -> list[Case]:
     return out
 
 
+def sample_flops(model, batch, cached: bool) -> int:
+    """FLOPs of one ``sample()`` (observe + every denoising step), with the memory K/V cache or
+    without it (``cache_static=False``)."""
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.sample(batch, cache_static=cached)
+    return counter.get_total_flops()
+
+
+def memory_kv_flops(args, emb, console: Console) -> None:
+    """--kv-flops: the table of sample() FLOPs with and without the memory K/V cache (no timing)."""
+    sizes = ["small"] + ([] if args.no_full else ["full"])
+    sources = [("lowdim", {"env_dim": 12}, None), ("cached", {}, args.kv_tokens)]
+    table = Table(title="FLOPs of one sample() (gr00t_n15, batch 1, counted on the meta device)")
+    for col in ("size", "h_t", "S", "streams", "no cache", "cache", "saved", "uncached / cached"):
+        table.add_column(col, justify="left" if col in ("size", "h_t") else "right")
+    rows = []
+    with console.status("counting FLOPs..."):
+        for size in sizes:
+            for backbone, kwargs, tokens in sources:
+                for n in args.streams:
+                    with torch.device("meta"):
+                        model = build_policy(emb, list(STREAMS[:n]), expert="gr00t_n15", size=size, backbone=backbone,
+                                             backbone_kwargs=kwargs).eval()
+                    batch = example_batch(model, 1, context_tokens=tokens or 256)
+                    S = int(model.observation(batch).features.shape[1])
+                    without, with_ = sample_flops(model, batch, False), sample_flops(model, batch, True)
+                    rows.append({"size": size, "backbone": backbone, "S": S, "streams": n, "flops_uncached": without,
+                                 "flops_cached": with_, "saved": 1 - with_ / without})
+                    table.add_row(size, backbone, str(S), f"+{n}" if n else "bare", f"{without / 1e9:.3f} G",
+                                  f"{with_ / 1e9:.3f} G", f"{100 * (1 - with_ / without):.1f} %", f"{without / with_:.2f}")
+    console.print(table)
+    print("| size | h_t | S | streams | GFLOP no cache | GFLOP cache | saved | no cache / cache |\n|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['size']} | {r['backbone']} | {r['S']} | {'+' + str(r['streams']) if r['streams'] else 'bare'} | "
+              f"{r['flops_uncached'] / 1e9:.3f} | {r['flops_cached'] / 1e9:.3f} | {100 * r['saved']:.1f} % | "
+              f"{r['flops_uncached'] / r['flops_cached']:.2f} |")
+    atomic_write_json(args.kv_out, {"torch": torch.__version__, "rows": rows})
+    console.print(f"wrote {args.kv_out}")
+
+
 def markdown_table(rows: list[dict], where: str, repeats: int, load: float) -> str:
     """The rows as a markdown table for docs/performance.md."""
     head = ("| expert | size | batch | streams | path | ms/chunk | IQR | x bare | FLOP x bare | latency / FLOP | loop / fused |\n"
@@ -151,6 +201,10 @@ def main() -> None:
                     help="paths of the full-size +2 case (each full-size model is built at once: loop and fused "
                          "together need ~20 GB for gr00t_n15)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/latency.json"))
+    ap.add_argument("--kv-flops", action="store_true",
+                    help="time nothing: count sample() FLOPs with and without the memory K/V cache (gr00t_n15)")
+    ap.add_argument("--kv-tokens", type=int, default=256, help="h_t tokens of the VLM-sized rows of --kv-flops")
+    ap.add_argument("--kv-out", type=Path, default=Path("benchmarks/results/memory_kv_flops.json"))
     args = ap.parse_args()
     if args.quick:
         args.experts, args.batches, args.streams = "gr00t_n15,pi0", "1", "0,2,4"
@@ -162,6 +216,11 @@ def main() -> None:
     if not args.full_paths or set(args.full_paths) - {"loop", "fused"}:
         ap.error(f"--full-paths takes loop and/or fused, got {','.join(args.full_paths) or 'nothing'}")
     console = Console(width=None if os.isatty(1) else 170)
+    if args.kv_flops:
+        if args.kv_tokens < 1:
+            ap.error(f"--kv-tokens must be >= 1, got {args.kv_tokens}")
+        memory_kv_flops(args, embodiment_with_four_sensors(), console)
+        return
     load = os.getloadavg()[0]
     if load > 0.5:
         console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: the machine is busy, these timings "
