@@ -217,9 +217,9 @@ class ActionExpert(nn.Module):
     def sampling_context(self, ctx: Any) -> Any:
         """The context of one sampling call's denoising steps, from ``observe``'s: an expert may
         attach caches of what every step recomputes identically (GR00T N1.5: the cross blocks'
-        K/V of h_t, ``gr00t_n15.blocks.MemoryKV``).  Called once per ``sample()`` call, only when
-        it reuses work across steps (``MossModel.sample(cache_static=True)``), never in training.
-        Default: ctx unchanged."""
+        K/V of h_t, ``gr00t_n15.blocks.MemoryKV``).  Called once per sampling call (``ActionExpert.sample``,
+        ``MossModel.sample`` unless ``cache_static=False``), never in training.  Default: ctx
+        unchanged."""
         return ctx
 
     def mirror(self, dim: int, width: int | None = None) -> PhysicalMember:

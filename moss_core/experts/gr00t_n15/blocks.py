@@ -12,6 +12,7 @@ One DiT block (norm_type "ada_norm", GR00T's BasicTransformerBlock):
 
     h   = LN(x) * (1 + scale(temb)) + shift(temb)           norm1 = AdaLayerNorm, no affine
     x   = x + to_out(Attention(q = h W_q, k/v = c W_k, c W_v))   c = h_t (cross) or h (self)
+                                                            (cross: k/v once per sample() call, MemoryKV)
     x   = x + FF(LN(x))                                     norm3 without affine, GELU-tanh MLP
 
 With interleave_self_attention, even blocks cross-attend to h_t (local blocks) and odd
