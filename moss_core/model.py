@@ -213,6 +213,23 @@ class SampleOutput:
     members: list[str] = field(default_factory=list)
 
 
+@dataclass
+class NoisyInputs:
+    """One training draw of the flow: the clean targets, their noise, tau and the noisy samples.
+
+    Every tensor is in the expert's padded action space or the stream's own dim."""
+
+    ctx: Any  # the expert's context of the observation (h_t and what its members read)
+    obs: Observation
+    actions: Tensor  # A_t padded to the expert's action dim [B, H, A_e]
+    eps: Tensor  # [B, H, A_e]
+    tau: Tensor  # [B]
+    noisy_actions: Tensor  # A_t^tau [B, H, A_e]
+    stream_tau: dict[str, Tensor]  # {m: [B]}, tau itself with shared_tau
+    noisy_futures: dict[str, Tensor] = field(default_factory=dict)  # {m: m_{t+1:t+H}^tau [B, H, d]}
+    future_targets: dict[str, Tensor] = field(default_factory=dict)  # {m: flow target [B, H, d]}
+
+
 class MossModel(nn.Module):
     """backbone -> h_t;  expert members + physical stream members -> velocities."""
 
@@ -321,31 +338,46 @@ class MossModel(nn.Module):
         return v_act, v_phy, result
 
     # -- training ----------------------------------------------------------------------------
-    def compute_loss(self, batch: dict[str, Any], lambda_phy: float = 0.1, use_action_loss: bool = True,
-                     generator: torch.Generator | None = None) -> dict[str, Tensor]:
-        """-> {"loss", "act", "phy", "phy/<m>"}; stage 1 passes use_action_loss=False."""
+    def noisy_inputs(self, batch: dict[str, Any], generator: torch.Generator | None = None,
+                     shared_tau: bool | None = None) -> NoisyInputs:
+        """Draw eps, tau (and per stream eps_m, tau_m) and build the noisy samples the velocity
+        field trains on: A_t^tau = interpolate(A_t, eps, tau), m^tau likewise for each stream's
+        future window m_{t+1:t+H} (with future prediction).  Draw order: eps, tau, then per stream
+        tau_m (unless shared) and eps_m, so one generator gives one draw.
+
+        shared_tau: None follows ``config.shared_tau``; True gives every stream the action's tau."""
         actions = batch["action"]
         B, H, A = actions.shape
         if H != self.config.horizon:
             raise ValueError(f"action chunk has {H} steps, model horizon is {self.config.horizon}")
+        shared = self.config.shared_tau if shared_tau is None else shared_tau
         dev = actions.device
-        ctx = self.expert.observe(self.observation(batch))
+        obs = self.observation(batch)
+        ctx = self.expert.observe(obs)
         a = self._pad(actions, self.expert.config.action_dim)
         eps = torch.randn(a.shape, generator=generator, device=dev, dtype=a.dtype)
         tau = self.expert.sample_time(B, generator=generator, device=dev)  # [B]
-        noisy_a = self.flow.interpolate(a, eps, tau)  # A_t^tau
-        noisy_f, targets, taus = {}, {}, {}
+        out = NoisyInputs(ctx, obs, a, eps, tau, self.flow.interpolate(a, eps, tau), {})
         for m in self.streams:
-            taus[m] = tau if self.config.shared_tau else self.expert.sample_time(B, generator=generator, device=dev)
+            out.stream_tau[m] = tau if shared else self.expert.sample_time(B, generator=generator, device=dev)
             if self.config.future_prediction:
                 if f"observation.{m}.future" not in batch:
                     raise KeyError(f"batch has no 'observation.{m}.future' (the future window L_phy needs for "
                                    f"modality '{m}'); batch keys: {', '.join(sorted(batch))}")
                 fut = batch[f"observation.{m}.future"]  # m_{t+1:t+H}
                 eps_m = torch.randn(fut.shape, generator=generator, device=dev, dtype=fut.dtype)
-                noisy_f[m] = self.flow.interpolate(fut, eps_m, taus[m])
-                targets[m] = self.flow.target(fut, eps_m)
-        v_act, v_phy, _ = self.velocity(batch, ctx, noisy_a, tau, noisy_f, taus)
+                out.noisy_futures[m] = self.flow.interpolate(fut, eps_m, out.stream_tau[m])
+                out.future_targets[m] = self.flow.target(fut, eps_m)
+        return out
+
+    def compute_loss(self, batch: dict[str, Any], lambda_phy: float = 0.1, use_action_loss: bool = True,
+                     generator: torch.Generator | None = None) -> dict[str, Tensor]:
+        """-> {"loss", "act", "phy", "phy/<m>"}; stage 1 passes use_action_loss=False."""
+        actions = batch["action"]
+        B, H, A = actions.shape
+        x = self.noisy_inputs(batch, generator)
+        a, eps, targets = x.actions, x.eps, x.future_targets
+        v_act, v_phy, _ = self.velocity(batch, x.ctx, x.noisy_actions, x.tau, x.noisy_futures, x.stream_tau)
         act_mask = ~batch["action_is_pad"].bool() if "action_is_pad" in batch else None
         l_act = flow_loss(v_act[..., :A], self.flow.target(a, eps)[..., :A], act_mask)
         out: dict[str, Tensor] = {"act": l_act}

@@ -78,22 +78,10 @@ def action_change(model: torch.nn.Module, batch: dict[str, Any], generator: torc
 
     Same observation, noisy actions A_t^tau = interpolate(A_t, eps, tau) and tau for both; the
     streams get their noisy true futures at the same tau."""
-    actions = batch["action"]
-    B, _, A = actions.shape
-    dev = actions.device
-    obs = model.observation(batch)
-    a = model._pad(actions, model.expert.config.action_dim)
-    eps = torch.randn(a.shape, generator=generator, device=dev, dtype=a.dtype)
-    tau = model.expert.sample_time(B, generator=generator, device=dev)  # [B]
-    noisy_a = model.flow.interpolate(a, eps, tau)
-    futures = {}
-    if model.config.future_prediction:
-        for m in model.streams:
-            fut = batch[f"observation.{m}.future"]
-            futures[m] = model.flow.interpolate(fut, torch.randn(fut.shape, generator=generator, device=dev,
-                                                                 dtype=fut.dtype), tau)
-    v, _, _ = model.velocity(batch, model.expert.observe(obs), noisy_a, tau, futures, {m: tau for m in model.streams})
-    bare = model.expert.velocity(obs, noisy_a, tau)
+    A = batch["action"].shape[-1]
+    x = model.noisy_inputs(batch, generator, shared_tau=True)
+    v, _, _ = model.velocity(batch, x.ctx, x.noisy_actions, x.tau, x.noisy_futures, x.stream_tau)
+    bare = model.expert.velocity(x.obs, x.noisy_actions, x.tau)
     return float((v - bare)[..., :A].abs().sum()), float(bare[..., :A].abs().sum())
 
 
