@@ -14,7 +14,7 @@ from moss_plugins.sim.experiment.plots import plot_traces
 from moss_plugins.sim.experiment.report import write_report
 from moss_plugins.sim.experiment.results import EvalResult, load_results, save_results
 from moss_plugins.sim.experiment.summary import AVERAGE, DOWN, UP, summarise, summary_dict
-from moss_plugins.sim.experiment.tables import markdown
+from moss_plugins.sim.experiment.tables import failure_kind_table, markdown
 from moss_plugins.sim.experiment.stats import compare_proportions, fisher_exact, holm, pool_seeds, wilson_interval
 
 
@@ -231,3 +231,18 @@ def test_decision_table_when_the_reference_row_reached_no_decision():
     md = decision_table(rows, {"task": "SortByWeight", "wrong": "wrong_side", "reference": ["base"]})
     assert "| base | — | 0 / 0 |" in md and "| moss | — | 3 / 4 | 75.0" in md
     assert "Holm-corrected over 0 rows" in md
+
+
+def test_failure_kinds_split_execution_from_the_hidden_decision():
+    """timeout is execution on every task, wrong_side the decision on SortByWeight, broken/dropped on
+    FragileGrasp; an unlabelled failure counts as execution; a base row over the limit is flagged."""
+    rows = [EvalResult("base", "gr00t_n15", "SortByWeight", 0, 5, 10, {"timeout": 2, "wrong_side": 3}),
+            EvalResult("base", "gr00t_n15", "SortByWeight", 1, 6, 10, {"wrong_side": 4}),
+            EvalResult("base", "gr00t_n15", "FragileGrasp", 0, 4, 10, {"broken": 3, "dropped": 2}),  # 1 unlabelled
+            EvalResult("moss", "gr00t_n15", "SortByWeight", 0, 5, 10, {"timeout": 5})]
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in failure_kind_table(rows).splitlines() if line.startswith("| ")}
+    # base: FragileGrasp 1 exec / 5 decision of 10; SortByWeight 2 / 7 of 20; pooled 3 / 12 of 30
+    assert lines["base"] == "| base | — | 10 / 50 | 10 / 35 | 10 / 40 |"
+    assert "(!)" not in lines["base"]  # 10 % of its episodes: within 15 %
+    assert failure_kind_table(rows, limit=0.05).count("(!) |") == 3  # every base cell is over 5 %
+    assert lines["moss"] == "| moss | — | — | 50 / 0 | 50 / 0 |"  # not a base row: never flagged

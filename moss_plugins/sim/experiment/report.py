@@ -11,7 +11,7 @@ from moss_core.io import atomic_write_text
 from moss_plugins.sim.experiment.plots import plot_success_bars, recording_figure
 from moss_plugins.sim.experiment.results import EvalResult, save_results
 from moss_plugins.sim.experiment.summary import summarise, summary_dict
-from moss_plugins.sim.experiment.tables import decision_table, markdown
+from moss_plugins.sim.experiment.tables import decision_table, failure_kind_table, markdown
 
 if TYPE_CHECKING:
     from moss_plugins.sim.experiment.runner import Experiment
@@ -70,6 +70,7 @@ def write_experiment_report(exp: "Experiment", timings: dict[str, float]) -> Pat
         paths = write_report(subset, folder, table.get("reference"), table["title"])
         body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
         parts.append(body)
+    parts.append(failure_kind_table(rows))
     for decision in exp.config.get("decisions", []):
         parts.append(decision_table(rows, decision))
     parts += [p for p in (curves_md, probe_table(probes)) if p]

@@ -7,6 +7,7 @@ from typing import Any
 
 from moss_plugins.sim.experiment.stats import fisher_exact, holm, wilson_interval
 from moss_plugins.sim.experiment.summary import AVERAGE, DOWN, UP, Summary
+from moss_plugins.sim.tasks import TASKS, failure_kind
 
 
 def _md(s: str) -> str:
@@ -124,3 +125,34 @@ def decision_table(rows, decision: dict[str, Any]) -> str:
         lines.append(f"| {k[0]} | {k[1] or '—'} | {right} / {n} | {100 * right / max(n, 1):.1f} "
                      f"[{100 * lo:.1f}, {100 * hi:.1f}] | {mark} |")
     return "\n".join(lines) + "\n"
+
+
+def failure_kind_table(rows, limit: float = 0.15, base_rows: tuple[str, ...] = ("base", "pi0_base")) -> str:
+    """Per row and task, the share of episodes lost to execution and to the hidden decision
+    (``tasks.failure_kind``: each task's ``decision_failures``; every other failure, ``timeout``
+    included, is execution, and so is a failed episode without a reason).  Rows in ``base_rows``
+    are checked against ``limit``: the base may lose at most that share to execution."""
+    cells: dict[tuple[str, str], dict[str, list[int]]] = {}  # (variant, condition) -> task -> [exec, decision, n]
+    for r in rows:
+        c = cells.setdefault((r.variant, r.condition), {}).setdefault(r.task, [0, 0, 0])
+        decided = sum(n for f, n in r.failures.items() if failure_kind(TASKS[r.task], f) == "decision")
+        c[0] += r.episodes - r.successes - decided
+        c[1] += decided
+        c[2] += r.episodes
+    if not cells:
+        return ""
+    tasks = sorted({t for per in cells.values() for t in per})
+    header = ["Variant", "Condition"] + tasks + [AVERAGE]
+    body = []
+    for (variant, cond), per in cells.items():
+        row = [variant, cond or "—"]
+        pooled = [sum(v[i] for v in per.values()) for i in range(3)]  # tasks pooled
+        for e, d, n in [per.get(t, (0, 0, 0)) for t in tasks] + [pooled]:
+            over = variant in base_rows and not cond and n and e / n > limit
+            row.append(f"{100 * e / n:.0f} / {100 * d / n:.0f}" + (" (!)" if over else "") if n else "—")
+        body.append(row)
+    return ("## Execution and decision failures\n\n"
+            "Per cell: % of episodes lost to execution / to the hidden decision (decision failures: "
+            + "; ".join(f"{t} {', '.join(sorted(TASKS[t].decision_failures)) or '-'}" for t in tasks)
+            + f"; every other failure, timeout included, is execution). (!): a base row losing more than "
+            f"{100 * limit:.0f} % of its episodes to execution.\n\n" + _table(header, body, 2) + "\n")
