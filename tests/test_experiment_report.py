@@ -240,9 +240,11 @@ def test_failure_kinds_split_execution_from_the_hidden_decision():
             EvalResult("base", "gr00t_n15", "SortByWeight", 1, 6, 10, {"wrong_side": 4}),
             EvalResult("base", "gr00t_n15", "FragileGrasp", 0, 4, 10, {"broken": 3, "dropped": 2}),  # 1 unlabelled
             EvalResult("moss", "gr00t_n15", "SortByWeight", 0, 5, 10, {"timeout": 5})]
-    lines = {line.split(" | ")[0].lstrip("| "): line for line in failure_kind_table(rows).splitlines() if line.startswith("| ")}
+    table = failure_kind_table(rows, base_rows=("base",))
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in table.splitlines() if line.startswith("| ")}
     # base: FragileGrasp 1 exec / 5 decision of 10; SortByWeight 2 / 7 of 20; pooled 3 / 12 of 30
     assert lines["base"] == "| base | — | 10 / 50 | 10 / 35 | 10 / 40 |"
     assert "(!)" not in lines["base"]  # 10 % of its episodes: within 15 %
-    assert failure_kind_table(rows, limit=0.05).count("(!) |") == 3  # every base cell is over 5 %
+    assert failure_kind_table(rows, limit=0.05, base_rows=("base",)).count("(!) |") == 3  # every base cell is over 5 %
+    assert failure_kind_table(rows, limit=0.05).count("(!) |") == 0  # no row named as a base
     assert lines["moss"] == "| moss | — | — | 50 / 0 | 50 / 0 |"  # not a base row: never flagged

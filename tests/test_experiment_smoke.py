@@ -44,6 +44,7 @@ def test_every_phase_writes_its_files(run):
     md = (out / "results.md").read_text()
     assert "| base (ref) |" in md and "dead:torque" in md and "Wall time per phase" in md
     assert "## Decision accuracy on SortByWeight" in md and "| moss_tt | dead:torque |" in md
+    assert "## Execution and decision failures" in md and "| base | — |" in md  # issue 9's split, per row
     for png in out.glob("tables/*/success.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     figures = sorted(out.glob("figures/*.png"))  # one insight figure per recording

@@ -70,7 +70,7 @@ def write_experiment_report(exp: "Experiment", timings: dict[str, float]) -> Pat
         paths = write_report(subset, folder, table.get("reference"), table["title"])
         body = paths["markdown"].read_text().replace(f"]({paths['plot'].name})", f"]({paths['plot'].relative_to(exp.out)})")
         parts.append(body)
-    parts.append(failure_kind_table(rows))
+    parts.append(failure_kind_table(rows, base_rows=tuple(v.name for v in exp.variants if v.variant == "base")))
     for decision in exp.config.get("decisions", []):
         parts.append(decision_table(rows, decision))
     parts += [p for p in (curves_md, probe_table(probes)) if p]

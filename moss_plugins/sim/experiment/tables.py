@@ -127,11 +127,12 @@ def decision_table(rows, decision: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def failure_kind_table(rows, limit: float = 0.15, base_rows: tuple[str, ...] = ("base", "pi0_base")) -> str:
+def failure_kind_table(rows, limit: float = 0.15, base_rows: tuple[str, ...] = ()) -> str:
     """Per row and task, the share of episodes lost to execution and to the hidden decision
     (``tasks.failure_kind``: each task's ``decision_failures``; every other failure, ``timeout``
-    included, is execution, and so is a failed episode without a reason).  Rows in ``base_rows``
-    are checked against ``limit``: the base may lose at most that share to execution."""
+    included, is execution, and so is a failed episode without a reason).  Rows named in
+    ``base_rows`` (the experiment's variant = "base" rows) are checked against ``limit``: a base
+    may lose at most that share to execution."""
     cells: dict[tuple[str, str], dict[str, list[int]]] = {}  # (variant, condition) -> task -> [exec, decision, n]
     for r in rows:
         c = cells.setdefault((r.variant, r.condition), {}).setdefault(r.task, [0, 0, 0])
