@@ -172,6 +172,55 @@ def memory_kv_flops(args, emb, console: Console) -> None:
     console.print(f"wrote {args.kv_out}")
 
 
+def memory_kv_latency(args, emb, console: Console) -> None:
+    """--kv-latency: ms per chunk of gr00t_n15 with and without the memory K/V cache, interleaved
+    (same model, same batch: ``sample(cache_static=True)`` against ``cache_static=False``)."""
+    load = os.getloadavg()[0]
+    if load > 0.5:
+        console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: not fit to publish")
+    torch.set_num_threads(args.threads)
+    sizes = ["small"] + ([] if args.no_full else ["full"])
+    sources = [("lowdim", {"env_dim": 12}, None), ("cached", {}, args.kv_tokens)]
+    cases = []
+    with console.status("building and warming up..."):
+        for size in sizes:
+            for backbone, kwargs, tokens in sources:
+                for n in ([0, 2] if size == "full" else args.streams):
+                    torch.manual_seed(0)
+                    model = build_policy(emb, list(STREAMS[:n]), expert="gr00t_n15", size=size, backbone=backbone,
+                                         backbone_kwargs=kwargs).eval()
+                    batch = example_batch(model, 1, context_tokens=tokens or 256,
+                                          generator=torch.Generator().manual_seed(0))
+                    S = int(model.observation(batch).features.shape[1])
+                    for cached in (False, True):
+                        run = lambda m=model, b=batch, c=cached: m.sample(b, generator=torch.Generator().manual_seed(0),  # noqa: E731
+                                                                            cache_static=c)
+                        for _ in range(args.warmup):
+                            run()
+                        cases.append({"size": size, "backbone": backbone, "S": S, "streams": n, "cached": cached,
+                                      "run": run, "times": []})
+    rng = random.Random(0)
+    with console.status("timing (interleaved rounds)..."):
+        for r in range(args.repeats):
+            order = [c for c in cases if c["size"] != "full" or r < args.full_repeats]
+            rng.shuffle(order)
+            for c in order:
+                t0 = time.perf_counter()
+                c["run"]()
+                c["times"].append((time.perf_counter() - t0) * 1e3)
+    rows = []
+    print(f"ms per chunk, gr00t_n15, batch 1, {args.threads} thread(s), median of interleaved rounds "
+          f"(load {load:.2f} at start)\n\n| size | h_t | S | streams | ms no cache | ms cache | no cache / cache |\n"
+          "|---|---|---|---|---|---|---|")
+    for off, on in zip(cases[::2], cases[1::2]):
+        a, b = statistics.median(off["times"]), statistics.median(on["times"])
+        rows.append({k: off[k] for k in ("size", "backbone", "S", "streams")} | {"ms_uncached": a, "ms_cached": b})
+        print(f"| {off['size']} | {off['backbone']} | {off['S']} | {'+' + str(off['streams']) if off['streams'] else 'bare'} | "
+              f"{a:.1f} | {b:.1f} | {a / b:.2f} |")
+    atomic_write_json(args.kv_out.with_name("memory_kv_latency.json"),
+                      {"torch": torch.__version__, "threads": args.threads, "load_average": load, "rows": rows})
+
+
 def markdown_table(rows: list[dict], where: str, repeats: int, load: float) -> str:
     """The rows as a markdown table for docs/performance.md."""
     head = ("| expert | size | batch | streams | path | ms/chunk | IQR | x bare | FLOP x bare | latency / FLOP | loop / fused |\n"
@@ -203,6 +252,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/latency.json"))
     ap.add_argument("--kv-flops", action="store_true",
                     help="time nothing: count sample() FLOPs with and without the memory K/V cache (gr00t_n15)")
+    ap.add_argument("--kv-latency", action="store_true",
+                    help="only time gr00t_n15 sample() with and without the memory K/V cache (interleaved)")
     ap.add_argument("--kv-tokens", type=int, default=256, help="h_t tokens of the VLM-sized rows of --kv-flops")
     ap.add_argument("--kv-out", type=Path, default=Path("benchmarks/results/memory_kv_flops.json"))
     args = ap.parse_args()
@@ -216,10 +267,10 @@ def main() -> None:
     if not args.full_paths or set(args.full_paths) - {"loop", "fused"}:
         ap.error(f"--full-paths takes loop and/or fused, got {','.join(args.full_paths) or 'nothing'}")
     console = Console(width=None if os.isatty(1) else 170)
-    if args.kv_flops:
+    if args.kv_flops or args.kv_latency:
         if args.kv_tokens < 1:
             ap.error(f"--kv-tokens must be >= 1, got {args.kv_tokens}")
-        memory_kv_flops(args, embodiment_with_four_sensors(), console)
+        (memory_kv_latency if args.kv_latency else memory_kv_flops)(args, embodiment_with_four_sensors(), console)
         return
     load = os.getloadavg()[0]
     if load > 0.5:
