@@ -142,3 +142,15 @@ def test_two_concurrent_collect_appends_leave_a_loadable_dataset(tmp_path, moss_
     assert len(ds.episodes) == 1 + 2 * len(ok)
     assert [e["episode_index"] for e in ds.episodes] == list(range(len(ds.episodes)))
     print(f"concurrent appends: {len(ok)} committed, {len(refused)} refused")
+
+
+def test_a_message_that_starts_with_a_quoted_name_keeps_its_quotes():
+    """An error naming a key first ('observation.state' has 10 values ...) prints whole; only a
+    message wrapped entirely in quotes (a KeyError's repr) loses them."""
+    from moss_core.cli.errors import message_of
+    from moss_core.policy import ObservationError
+
+    msg = "'observation.state' has 10 values (shape [10]), the policy expects 9"
+    assert message_of(ObservationError(msg)) == msg
+    assert message_of(KeyError("no feature 'observation.wrench'")) == "no feature 'observation.wrench'"
+    assert message_of(ValueError("'whole message quoted'")) == "whole message quoted"

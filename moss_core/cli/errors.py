@@ -46,7 +46,9 @@ def message_of(exc: BaseException) -> str:
         msg = str(exc.args[0])
     else:
         msg = str(exc)
-    msg = msg.strip().strip("'\"")
+    msg = msg.strip()
+    if len(msg) >= 2 and msg[0] == msg[-1] and msg[0] in "'\"":  # a message wrapped whole in quotes
+        msg = msg[1:-1]
     return msg.splitlines()[0] if msg else type(exc).__name__
 
 
