@@ -140,28 +140,36 @@ def sample_flops(model, batch, cached: bool) -> int:
     return counter.get_total_flops()
 
 
+def memory_kv_cases(args, emb, meta: bool, full_streams=None):
+    """The --kv-* cases: (size, h_t source, S, streams, model, batch) for gr00t_n15 at batch 1,
+    small (and full unless --no-full) size, the lowdim h_t and a VLM-sized one of --kv-tokens.
+    full_streams: the stream counts at full size (default: --streams)."""
+    sizes = ["small"] + ([] if args.no_full else ["full"])
+    for size in sizes:
+        for backbone, kwargs, tokens in (("lowdim", {"env_dim": 12}, None), ("cached", {}, args.kv_tokens)):
+            for n in (full_streams or args.streams) if size == "full" else args.streams:
+                torch.manual_seed(0)
+                with torch.device("meta") if meta else nullcontext():
+                    model = build_policy(emb, list(STREAMS[:n]), expert="gr00t_n15", size=size, backbone=backbone,
+                                         backbone_kwargs=kwargs).eval()
+                batch = example_batch(model, 1, context_tokens=tokens or 256,
+                                      generator=None if meta else torch.Generator().manual_seed(0))
+                yield size, backbone, int(model.observation(batch).features.shape[1]), n, model, batch
+
+
 def memory_kv_flops(args, emb, console: Console) -> None:
     """--kv-flops: the table of sample() FLOPs with and without the memory K/V cache (no timing)."""
-    sizes = ["small"] + ([] if args.no_full else ["full"])
-    sources = [("lowdim", {"env_dim": 12}, None), ("cached", {}, args.kv_tokens)]
     table = Table(title="FLOPs of one sample() (gr00t_n15, batch 1, counted on the meta device)")
     for col in ("size", "h_t", "S", "streams", "no cache", "cache", "saved", "uncached / cached"):
         table.add_column(col, justify="left" if col in ("size", "h_t") else "right")
     rows = []
     with console.status("counting FLOPs..."):
-        for size in sizes:
-            for backbone, kwargs, tokens in sources:
-                for n in args.streams:
-                    with torch.device("meta"):
-                        model = build_policy(emb, list(STREAMS[:n]), expert="gr00t_n15", size=size, backbone=backbone,
-                                             backbone_kwargs=kwargs).eval()
-                    batch = example_batch(model, 1, context_tokens=tokens or 256)
-                    S = int(model.observation(batch).features.shape[1])
-                    without, with_ = sample_flops(model, batch, False), sample_flops(model, batch, True)
-                    rows.append({"size": size, "backbone": backbone, "S": S, "streams": n, "flops_uncached": without,
-                                 "flops_cached": with_, "saved": 1 - with_ / without})
-                    table.add_row(size, backbone, str(S), f"+{n}" if n else "bare", f"{without / 1e9:.3f} G",
-                                  f"{with_ / 1e9:.3f} G", f"{100 * (1 - with_ / without):.1f} %", f"{without / with_:.2f}")
+        for size, backbone, S, n, model, batch in memory_kv_cases(args, emb, meta=True):
+            without, with_ = sample_flops(model, batch, False), sample_flops(model, batch, True)
+            rows.append({"size": size, "backbone": backbone, "S": S, "streams": n, "flops_uncached": without,
+                         "flops_cached": with_, "saved": 1 - with_ / without})
+            table.add_row(size, backbone, str(S), f"+{n}" if n else "bare", f"{without / 1e9:.3f} G",
+                          f"{with_ / 1e9:.3f} G", f"{100 * (1 - with_ / without):.1f} %", f"{without / with_:.2f}")
     console.print(table)
     print("| size | h_t | S | streams | GFLOP no cache | GFLOP cache | saved | no cache / cache |\n|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -179,26 +187,16 @@ def memory_kv_latency(args, emb, console: Console) -> None:
     if load > 0.5:
         console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: not fit to publish")
     torch.set_num_threads(args.threads)
-    sizes = ["small"] + ([] if args.no_full else ["full"])
-    sources = [("lowdim", {"env_dim": 12}, None), ("cached", {}, args.kv_tokens)]
     cases = []
     with console.status("building and warming up..."):
-        for size in sizes:
-            for backbone, kwargs, tokens in sources:
-                for n in ([0, 2] if size == "full" else args.streams):
-                    torch.manual_seed(0)
-                    model = build_policy(emb, list(STREAMS[:n]), expert="gr00t_n15", size=size, backbone=backbone,
-                                         backbone_kwargs=kwargs).eval()
-                    batch = example_batch(model, 1, context_tokens=tokens or 256,
-                                          generator=torch.Generator().manual_seed(0))
-                    S = int(model.observation(batch).features.shape[1])
-                    for cached in (False, True):
-                        run = lambda m=model, b=batch, c=cached: m.sample(b, generator=torch.Generator().manual_seed(0),  # noqa: E731
-                                                                            cache_static=c)
-                        for _ in range(args.warmup):
-                            run()
-                        cases.append({"size": size, "backbone": backbone, "S": S, "streams": n, "cached": cached,
-                                      "run": run, "times": []})
+        for size, backbone, S, n, model, batch in memory_kv_cases(args, emb, meta=False, full_streams=[0, 2]):
+            for cached in (False, True):
+                run = lambda m=model, b=batch, c=cached: m.sample(b, generator=torch.Generator().manual_seed(0),  # noqa: E731
+                                                                    cache_static=c)
+                for _ in range(args.warmup):
+                    run()
+                cases.append({"size": size, "backbone": backbone, "S": S, "streams": n, "cached": cached,
+                              "run": run, "times": []})
     rng = random.Random(0)
     with console.status("timing (interleaved rounds)..."):
         for r in range(args.repeats):
