@@ -4,6 +4,12 @@ An expert reads the true scene (object pose, and the hidden value) from the robo
 follows a short list of waypoints with smooth, speed-limited moves.  ``blind=True`` makes the
 same script ignore the hidden value (it guesses or assumes the nominal one): that is the oracle
 check that the decision really hinges on the hidden quantity (its success must sit near chance).
+
+FragileExpert also has *observability probes* (``reactive="proprio"`` or ``"tactile"``): no hidden
+value, the grip decided only from what a learned policy observes (``observation.state`` or
+``observation.tactile``): close until the contact signal fires, then hold.  ``decide_every=8``
+takes that decision only at the start of each 8-step chunk, as the default evaluation executes a
+learned policy's chunks open loop.  They answer which observation can decide the grip in time.
 """
 
 from __future__ import annotations
@@ -21,6 +27,46 @@ OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0
 PAD_CONTACT_OFFSET = 0.0005  # finger joint q at which the pad face touches an object of half-width w: q = w + this
 FINGER_SERVO_KP = 1000.0  # N/m, Panda gripper position actuator
 GRIP_STEP = 0.002  # finger target change per control step (FinePandaGripper speed 0.1 x 0.04 m / 2)
+CONTROL_HZ = 20
+# Contact thresholds of the observability probes, fixed from the physics before any probe ran:
+# a free finger closes at up to GRIP_STEP x CONTROL_HZ = 0.04 m/s (0.034 m/s measured, the servo
+# lags); "moving" is half of that, "stalled" a quarter.
+MOVING_SPEED = 0.5 * GRIP_STEP * CONTROL_HZ  # m/s, per finger joint
+STALL_SPEED = 0.25 * GRIP_STEP * CONTROL_HZ
+# a free pad reads 0 N; the egg breaks at a mean pad force of 8 N (FragileGrasp.BREAK_N) and
+# weighs ~0.5 N, so 1 N on a pad is contact, far below breaking
+TOUCH_N = 1.0
+
+
+class FingerStall:
+    """Proprioceptive contact, from observation.state only: while the last executed gripper command
+    is CLOSE (channel 9), both finger joints first move faster than MOVING_SPEED and then one
+    moves slower than STALL_SPEED (channels 7, 8).  Call it on every frame (it remembers "moved"
+    within one close, as a policy's observation window would); a fresh one per episode."""
+
+    def __init__(self) -> None:
+        self.moved = False
+
+    def __call__(self, obs: dict) -> bool:
+        state = obs["observation.state"]
+        speed = np.abs(state[7:9])
+        if state[9] <= 0.5:  # not closing: an overdamped finger starts slowly, so a new close starts over
+            self.moved = False
+            return False
+        self.moved = self.moved or bool(speed.min() > MOVING_SPEED)
+        return self.moved and bool(speed.min() < STALL_SPEED)
+
+
+class PadTouch:
+    """Tactile contact, from observation.tactile only: a pad's summed force vector (its 5 units,
+    [2, 5, 3] -> [2, 3]) exceeds TOUCH_N."""
+
+    def __call__(self, obs: dict) -> bool:
+        per_pad = obs["observation.tactile"].reshape(2, 5, 3).sum(axis=1)
+        return bool(np.linalg.norm(per_pad, axis=1).max() > TOUCH_N)
+
+
+CONTACT_SIGNALS = {"proprio": FingerStall, "tactile": PadTouch}  # name -> class of a per-episode signal
 
 
 @dataclass
@@ -41,10 +87,12 @@ class WaypointExpert:
         self.plan: list[Waypoint] = []
         self.i = 0
         self.waited = 0
+        self.t = 0  # control steps acted so far
+        self.obs: dict | None = None  # the observation act() was last given
 
     def reset(self) -> None:
         self.plan = self.make_plan()
-        self.i, self.waited = 0, 0
+        self.i, self.waited, self.t = 0, 0, 0
 
     def make_plan(self) -> list[Waypoint]:
         raise NotImplementedError
@@ -53,6 +101,7 @@ class WaypointExpert:
         return wp.grip
 
     def act(self, obs: dict | None = None) -> np.ndarray:
+        self.obs = obs
         sim = self.env.sim_env
         if self.i >= len(self.plan):
             wp = self.plan[-1]
@@ -71,6 +120,7 @@ class WaypointExpert:
         action[:3] = np.clip(step / OSC_MAX_DELTA[0], -1, 1)
         action[3:6] = np.clip(0.5 * rot / OSC_MAX_DELTA[3], -1, 1)
         action[6] = self.grip_command(wp)
+        self.t += 1
         return action.astype(np.float32)
 
 
@@ -101,18 +151,43 @@ class SortExpert(WaypointExpert):
 
 class FragileExpert(WaypointExpert):
     """Closes the fingers to a target q = w + offset - squeeze, w the (true or guessed) half-width;
-    the grip command goes to HOLD once there, 1-2 steps after the pads touch."""
+    the grip command goes to HOLD once there, 1-2 steps after the pads touch.
+
+    ``reactive="proprio"`` / ``"tactile"`` is an observability probe instead: it never reads the
+    hidden width; while a CLOSE waypoint runs it closes until ``CONTACT_SIGNALS[reactive](obs)``
+    fires and then holds (latched until the gripper opens).  ``decide_every=k`` re-decides only
+    on steps t = 0, k, 2k, ... and keeps that command in between (k-step open-loop chunks)."""
 
     SQUEEZE = 0.0025  # m past contact: ~2-5 N with the 1000 N/m finger servo
+
+    def __init__(self, env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
+                 decide_every: int = 1):
+        if reactive is not None and reactive not in CONTACT_SIGNALS:
+            raise ValueError(f"reactive must be one of {sorted(CONTACT_SIGNALS)} or None, got '{reactive}'")
+        if reactive is not None and blind:
+            raise ValueError("reactive probes read no hidden value already; blind=True makes no sense with them")
+        if int(decide_every) != decide_every or decide_every < 1:
+            raise ValueError(f"decide_every must be a positive int (steps per grip decision), got {decide_every}")
+        if decide_every != 1 and reactive is None:
+            raise ValueError(f"decide_every={decide_every} needs reactive='proprio' or 'tactile'")
+        super().__init__(env, blind=blind, seed=seed)
+        self.reactive, self.decide_every = reactive, int(decide_every)
+
+    def reset(self) -> None:
+        super().reset()
+        self.holding = False  # the probe's latch: contact seen during this grasp
+        self.closing_command = CLOSE  # the probe's last decision, kept between decision steps
+        self.contact = CONTACT_SIGNALS[self.reactive]() if self.reactive else None
 
     def make_plan(self):
         task: FragileGrasp = self.env.task
         pos, _ = task.object_pose(self.env.sim_env)
-        if self.blind:  # guess the size class, take the middle of its range
-            w = float(np.mean(task.SIZES[int(self.rng.integers(2))]))
-        else:
-            w = task.hidden["half_width"]
-        self.q_target = w + PAD_CONTACT_OFFSET - self.SQUEEZE
+        if self.reactive is None:
+            if self.blind:  # guess the size class, take the middle of its range
+                w = float(np.mean(task.SIZES[int(self.rng.integers(2))]))
+            else:
+                w = task.hidden["half_width"]
+            self.q_target = w + PAD_CONTACT_OFFSET - self.SQUEEZE
         # one grasp height for every egg (the body sits at one height; the egg's equator is w - NOMINAL
         # above it, +-5 mm): a little low, so the pads meet the small eggs above and the large below it
         grasp_z = pos[2] - 0.004
@@ -131,9 +206,21 @@ class FragileExpert(WaypointExpert):
 
     def grip_command(self, wp):
         if wp.grip != CLOSE:
+            self.holding, self.closing_command = False, CLOSE
             return wp.grip
+        if self.reactive is not None:
+            return self.reactive_command()
         ctrl = self.env.sim_env.sim.data.ctrl[self._finger1()]
         return CLOSE if ctrl - GRIP_STEP / 2 > self.q_target else HOLD
+
+    def reactive_command(self) -> float:
+        """The probe's grip: from the observations only (never the hidden width, never the sim).
+        The signal sees every frame; the decision is taken on steps t = 0, k, 2k, ... only."""
+        seen = self.contact(self.obs)
+        if self.t % self.decide_every == 0 and not self.holding:
+            self.holding = seen
+            self.closing_command = HOLD if self.holding else CLOSE
+        return self.closing_command
 
     def _finger1(self) -> int:
         m = self.env.sim_env.sim.model
@@ -168,8 +255,16 @@ class WipeExpert(WaypointExpert):
 EXPERTS = {"SortByWeight": SortExpert, "FragileGrasp": FragileExpert, "BoardWipe": WipeExpert}
 
 
-def make_expert(env: MossSimEnv, blind: bool = False, seed=None) -> WaypointExpert:
-    return EXPERTS[env.task_name](env, blind=blind, seed=seed)
+def make_expert(env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
+                decide_every: int = 1) -> WaypointExpert:
+    """The task's expert; ``reactive``/``decide_every`` pick an observability probe (FragileExpert)."""
+    cls = EXPERTS[env.task_name]
+    if reactive is None and decide_every == 1:
+        return cls(env, blind=blind, seed=seed)
+    if not issubclass(cls, FragileExpert):
+        probed = sorted(t for t, c in EXPERTS.items() if issubclass(c, FragileExpert))
+        raise ValueError(f"observability probes (reactive=) exist for {', '.join(probed)}, not '{env.task_name}'")
+    return cls(env, blind=blind, seed=seed, reactive=reactive, decide_every=decide_every)
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -180,9 +275,10 @@ def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.nd
     return out
 
 
-def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, action_noise: float = 0.0) -> dict:
+def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, action_noise: float = 0.0,
+               reactive: str | None = None, decide_every: int = 1) -> dict:
     """One episode; ``on_frame(obs, action)`` sees every frame with the expert's action.  Returns
-    the final info + steps.
+    the final info + steps.  ``reactive``/``decide_every``: an observability probe (make_expert).
 
     ``action_noise`` > 0 executes a perturbed action (``perturb``) while ``on_frame`` still gets
     the expert's own action for the state the perturbation led to: the corrective label that
@@ -190,7 +286,7 @@ def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, a
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0 (std in action units), got {action_noise}")
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env, blind=blind, seed=[seed, 7919])  # its own stream, independent of the scene
+    expert = make_expert(env, blind=blind, seed=[seed, 7919], reactive=reactive, decide_every=decide_every)  # own rng stream
     expert.reset()
     noise_rng = np.random.default_rng([seed, 104729])
     for t in range(env.horizon):
@@ -205,25 +301,34 @@ def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, a
     return info
 
 
-def success_rates(task: str, episodes: int, seed: int = 0, blind: bool = False) -> dict:
-    """Expert (or blind oracle-check) success over seeds seed..seed+episodes-1."""
+def success_rates(task: str, episodes: int, seed: int = 0, blind: bool = False, reactive: str | None = None,
+                  decide_every: int = 1) -> dict:
+    """Expert (or blind oracle-check, or observability probe) success over seeds seed..seed+episodes-1."""
     env = MossSimEnv(task)
     try:
-        infos = [run_expert(env, seed=s, blind=blind) for s in range(seed, seed + episodes)]
+        infos = [run_expert(env, seed=s, blind=blind, reactive=reactive, decide_every=decide_every)
+                 for s in range(seed, seed + episodes)]
     finally:
         env.close()
     fails: dict[str, int] = {}
     for i in infos:
         if not i["success"]:
             fails[i["failure"]] = fails.get(i["failure"], 0) + 1
-    return {"task": task, "blind": blind, "episodes": episodes, "successes": sum(i["success"] for i in infos),
-            "failures": fails}
+    return {"task": task, "blind": blind, "reactive": reactive, "decide_every": decide_every, "episodes": episodes,
+            "successes": sum(i["success"] for i in infos), "failures": fails}
+
+
+POLICIES = ("expert", "blind", *CONTACT_SIGNALS)  # what main() can run: the probes by their signal's name
 
 
 def main(argv=None) -> None:
-    """python -m moss_plugins.sim.demonstrators --episodes 50: expert and blind success per task."""
+    """python -m moss_plugins.sim.demonstrators --episodes 50: expert and blind success per task.
+
+    --policies expert blind proprio tactile [--decide-every 8] adds the observability probes
+    (FragileGrasp-style tasks), --out FILE.json keeps the rows."""
     import argparse
 
+    from moss_core.io import atomic_write_json
     from moss_plugins.sim.experiment.stats import wilson_interval
     from moss_plugins.sim.tasks import TASKS
 
@@ -231,15 +336,26 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--policies", nargs="*", default=["expert", "blind"], choices=POLICIES)
+    p.add_argument("--decide-every", type=int, default=1, help="probes: steps per grip decision (8 = chunked)")
+    p.add_argument("--out", default=None, help="write the rows as JSON")
     args = p.parse_args(argv)
-    print(f"{'task':<14} {'policy':<14} {'success':>9} {'95% CI':>13}  failures")
+    rows = []
+    print(f"{'task':<16} {'policy':<16} {'success':>9} {'95% CI':>13}  failures")
     for task in args.tasks:
-        for blind in (False, True):
-            r = success_rates(task, args.episodes, args.seed, blind)
+        for policy in args.policies:
+            probe = policy if policy in CONTACT_SIGNALS else None
+            r = success_rates(task, args.episodes, args.seed, blind=policy == "blind", reactive=probe,
+                              decide_every=args.decide_every if probe else 1)
             lo, hi = wilson_interval(r["successes"], r["episodes"])
-            name = "blind (oracle)" if blind else "expert"
-            print(f"{task:<14} {name:<14} {r['successes']:>4}/{r['episodes']:<4} {lo:6.0%}-{hi:4.0%}  {r['failures']}",
+            name = {"blind": "blind (oracle)"}.get(policy, policy)
+            if probe:
+                name += f" /{args.decide_every}"
+            rows.append({**r, "policy": name, "seed": args.seed, "ci95": [lo, hi]})
+            print(f"{task:<16} {name:<16} {r['successes']:>4}/{r['episodes']:<4} {lo:6.0%}-{hi:4.0%}  {r['failures']}",
                   flush=True)
+    if args.out:
+        atomic_write_json(args.out, rows)
 
 
 if __name__ == "__main__":
