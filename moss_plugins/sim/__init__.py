@@ -23,7 +23,7 @@ from moss_plugins.sim import verbosity
 
 verbosity.install()  # before robosuite's first import: its per-env INFO / WARNING lines only with --verbose
 
-TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe")  # == moss_plugins.sim.tasks.TASKS (tested)
+TASK_NAMES = ("SortByWeight", "FragileGrasp", "BoardWipe", "SoftGrasp")  # == moss_plugins.sim.tasks.TASKS (tested)
 
 
 def gym_id(task: str) -> str:

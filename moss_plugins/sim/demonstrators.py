@@ -20,7 +20,7 @@ import numpy as np
 from robosuite.utils.transform_utils import mat2quat, quat2axisangle
 
 from moss_plugins.sim.env import HOME_MAT, MossSimEnv
-from moss_plugins.sim.scene import OSC_MAX_DELTA, TABLE_TOP_Z
+from moss_plugins.sim.scene import FINGER_HALF_RANGE, OSC_MAX_DELTA, TABLE_TOP_Z
 from moss_plugins.sim.tasks import START_X, BoardWipe, FragileGrasp, SortByWeight
 
 OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0
@@ -29,10 +29,11 @@ FINGER_SERVO_KP = 1000.0  # N/m, Panda gripper position actuator
 GRIP_STEP = 0.002  # finger target change per control step (FinePandaGripper speed 0.1 x 0.04 m / 2)
 CONTROL_HZ = 20
 # Contact thresholds of the observability probes, fixed from the physics before any probe ran:
-# a free finger closes at up to GRIP_STEP x CONTROL_HZ = 0.04 m/s (0.034 m/s measured, the servo
-# lags); "moving" is half of that, "stalled" a quarter.
-MOVING_SPEED = 0.5 * GRIP_STEP * CONTROL_HZ  # m/s, per finger joint
-STALL_SPEED = 0.25 * GRIP_STEP * CONTROL_HZ
+# a free finger closes at up to (finger target step) x CONTROL_HZ, 0.04 m/s on FragileGrasp
+# (0.034 m/s measured, the servo lags); "moving" is half of that, "stalled" a quarter.
+MOVING_FRACTION, STALL_FRACTION = 0.5, 0.25
+MOVING_SPEED = MOVING_FRACTION * GRIP_STEP * CONTROL_HZ  # m/s per finger joint, on FragileGrasp
+STALL_SPEED = STALL_FRACTION * GRIP_STEP * CONTROL_HZ
 # a free pad reads 0 N; the egg breaks at a mean pad force of 8 N (FragileGrasp.BREAK_N) and
 # weighs ~0.5 N, so 1 N on a pad is contact, far below breaking
 TOUCH_N = 1.0
@@ -40,11 +41,14 @@ TOUCH_N = 1.0
 
 class FingerStall:
     """Proprioceptive contact, from observation.state only: while the last executed gripper command
-    is CLOSE (channel 9), both finger joints first move faster than MOVING_SPEED and then one
-    moves slower than STALL_SPEED (channels 7, 8).  Call it on every frame (it remembers "moved"
-    within one close, as a policy's observation window would); a fresh one per episode."""
+    is CLOSE (channel 9), both finger joints first move faster than MOVING_FRACTION of the free
+    closing speed and then one moves slower than STALL_FRACTION of it (channels 7, 8).  Call it on
+    every frame (it remembers "moved" within one close, as a policy's observation window would);
+    a fresh one per episode.  ``grip_step``: the task's finger target step (m per control step)."""
 
-    def __init__(self) -> None:
+    def __init__(self, grip_step: float = GRIP_STEP) -> None:
+        free = grip_step * CONTROL_HZ
+        self.moving_speed, self.stall_speed = MOVING_FRACTION * free, STALL_FRACTION * free
         self.moved = False
 
     def __call__(self, obs: dict) -> bool:
@@ -53,13 +57,16 @@ class FingerStall:
         if state[9] <= 0.5:  # not closing: an overdamped finger starts slowly, so a new close starts over
             self.moved = False
             return False
-        self.moved = self.moved or bool(speed.min() > MOVING_SPEED)
-        return self.moved and bool(speed.min() < STALL_SPEED)
+        self.moved = self.moved or bool(speed.min() > self.moving_speed)
+        return self.moved and bool(speed.min() < self.stall_speed)
 
 
 class PadTouch:
     """Tactile contact, from observation.tactile only: a pad's summed force vector (its 5 units,
-    [2, 5, 3] -> [2, 3]) exceeds TOUCH_N."""
+    [2, 5, 3] -> [2, 3]) exceeds TOUCH_N.  (``grip_step`` is accepted and unused.)"""
+
+    def __init__(self, grip_step: float = GRIP_STEP) -> None:
+        pass
 
     def __call__(self, obs: dict) -> bool:
         per_pad = obs["observation.tactile"].reshape(2, 5, 3).sum(axis=1)
@@ -159,6 +166,8 @@ class FragileExpert(WaypointExpert):
     on steps t = 0, k, 2k, ... and keeps that command in between (k-step open-loop chunks)."""
 
     SQUEEZE = 0.0025  # m past contact: ~2-5 N with the 1000 N/m finger servo
+    CLOSE_WAIT = 14  # steps the grasp waypoint lasts: the close from fully open, and the squeeze
+    APPROACH_GRIP = OPEN  # the gripper command on the way to the egg
 
     def __init__(self, env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
                  decide_every: int = 1):
@@ -177,7 +186,8 @@ class FragileExpert(WaypointExpert):
         super().reset()
         self.holding = False  # the probe's latch: contact seen during this grasp
         self.closing_command = CLOSE  # the probe's last decision, kept between decision steps
-        self.contact = CONTACT_SIGNALS[self.reactive]() if self.reactive else None
+        self.grip_step = self.env.task.grip_speed * FINGER_HALF_RANGE  # finger target change per CLOSE step
+        self.contact = CONTACT_SIGNALS[self.reactive](self.grip_step) if self.reactive else None
 
     def make_plan(self):
         task: FragileGrasp = self.env.task
@@ -194,9 +204,9 @@ class FragileExpert(WaypointExpert):
         up = grasp_z + 0.08
         dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + task.NOMINAL + 0.012]  # body height is w-independent
         return [
-            Waypoint(np.r_[pos[:2], grasp_z + 0.04], OPEN, tol=0.01),
-            Waypoint(np.r_[pos[:2], grasp_z], OPEN, tol=0.004, speed=0.015),
-            Waypoint(np.r_[pos[:2], grasp_z], CLOSE, tol=0.01, wait=14),
+            Waypoint(np.r_[pos[:2], grasp_z + 0.04], self.APPROACH_GRIP, tol=0.01),
+            Waypoint(np.r_[pos[:2], grasp_z], self.APPROACH_GRIP, tol=0.004, speed=0.015),
+            Waypoint(np.r_[pos[:2], grasp_z], CLOSE, tol=0.01, wait=self.CLOSE_WAIT),
             Waypoint(np.r_[pos[:2], up], CLOSE, tol=0.01, wait=3, speed=0.015),
             Waypoint(np.r_[dish[:2], up], CLOSE, tol=0.01),
             Waypoint(dish, CLOSE, tol=0.005, speed=0.012),
@@ -211,7 +221,7 @@ class FragileExpert(WaypointExpert):
         if self.reactive is not None:
             return self.reactive_command()
         ctrl = self.env.sim_env.sim.data.ctrl[self._finger1()]
-        return CLOSE if ctrl - GRIP_STEP / 2 > self.q_target else HOLD
+        return CLOSE if ctrl - self.grip_step / 2 > self.q_target else HOLD
 
     def reactive_command(self) -> float:
         """The probe's grip: from the observations only (never the hidden width, never the sim).
@@ -252,7 +262,17 @@ class WipeExpert(WaypointExpert):
         ]
 
 
-EXPERTS = {"SortByWeight": SortExpert, "FragileGrasp": FragileExpert, "BoardWipe": WipeExpert}
+class SoftGraspExpert(FragileExpert):
+    """FragileExpert for SoftGrasp: the fingers start pre-shaped (kept while approaching) and
+    close at a quarter of the speed; the squeeze goes into the compliant egg."""
+
+    SQUEEZE = 0.0027  # m past contact: ~3 N into the ~1.1 kN/m egg through the 20 kN/m servo
+    CLOSE_WAIT = 40  # 25-29 steps of close from the pre-shape to a small egg, then the squeeze
+    APPROACH_GRIP = HOLD
+
+
+EXPERTS = {"SortByWeight": SortExpert, "FragileGrasp": FragileExpert, "BoardWipe": WipeExpert,
+           "SoftGrasp": SoftGraspExpert}
 
 
 def make_expert(env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,

@@ -35,18 +35,25 @@ def gripper_command(action):
     return np.where(np.abs(action) >= GRIP_DEADBAND, np.sign(action), 0.0)
 
 
+GRIP_SPEED = 0.1  # fraction of the finger command's [-1, 1] range moved per control step (stock Panda: 0.2)
+FINGER_HALF_RANGE = 0.02  # m of finger target per unit of that command (ctrlrange 0..0.04 m)
+
+
 class FinePandaGripper(PandaGripper):
     """Panda gripper whose command moves 0.1 of its range per control step (stock: 0.2),
 
-    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range).
+    so grip force can be set in ~2 N steps (finger servo kp=1000 N/m, 0.04 m range).  A task may
+    set another rate (``Task.grip_speed``; MossTableEnv sets ``step_fraction``).
 
     The command is ternary with a dead band: > GRIP_DEADBAND closes, < -GRIP_DEADBAND opens,
     anything between holds.  robosuite's Panda gripper acts on sign(command), so "hold" needs an
     exact 0.0, which a learned (regressed, sampled) action never is."""
 
+    step_fraction = GRIP_SPEED
+
     @property
     def speed(self):
-        return 0.1
+        return self.step_fraction
 
     def format_action(self, action):
         return super().format_action(gripper_command(action))
@@ -92,6 +99,7 @@ class MossTableEnv(ManipulationEnv):
     def _load_model(self):
         super()._load_model()
         robot = self.robots[0]
+        robot.gripper["right"].step_fraction = getattr(self.task, "grip_speed", GRIP_SPEED)
         robot.robot_model.set_base_xpos(robot.robot_model.base_xpos_offset["table"](TABLE_SIZE[0]))
         arena = TableArena(table_full_size=TABLE_SIZE, table_friction=(1.0, 5e-3, 1e-4), table_offset=self.table_offset)
         arena.set_origin([0, 0, 0])

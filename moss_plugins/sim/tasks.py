@@ -5,6 +5,8 @@ Every task hides one physical quantity that neither the camera nor ``observation
 
     SortByWeight   mass of an identical-looking block        -> place left if light, right if heavy
     FragileGrasp   size of the egg's contact surface           -> grip hard enough to hold, not to crack
+    SoftGrasp      the same, with a compliant egg and a stiff, slow gripper: the fingers do not
+                   stall at contact, so only touch tells it, and there is more than a chunk to react
     BoardWipe      height of the board's top surface           -> press within a force band while wiping
 
 Where a hidden quantity is geometric, the *collision* geometry carries it and the *visual*
@@ -22,7 +24,7 @@ from robosuite.utils.transform_utils import convert_quat
 
 from moss_core.io import atomic_write_text
 from moss_plugins.sim.meshes import CACHE, egg_mesh, export_stl
-from moss_plugins.sim.scene import TABLE_TOP_Z
+from moss_plugins.sim.scene import FINGER_HALF_RANGE, GRIP_SPEED, TABLE_TOP_Z
 
 START_X = -0.06  # objects start a little in front of the home eef (x = -0.10), to keep episodes short
 ENV_STATE_DIM = 10  # object position (3), object quaternion xyzw (4), eef minus object position (3)
@@ -61,6 +63,8 @@ class Task:
     # what ``moss collect`` uses unless told otherwise: the imitator sees states off the expert's
     # path, labelled with the expert's correction
     demo_action_noise: float = 0.0
+    # finger command moved per control step (FinePandaGripper.step_fraction; x 0.02 m of target)
+    grip_speed: float = GRIP_SPEED
 
     def __init__(self) -> None:
         self.rng = np.random.default_rng(0)
@@ -349,6 +353,71 @@ class FragileGrasp(Task):
 
 
 # ----------------------------------------------------------------------------------------------
+class SoftGrasp(FragileGrasp):
+    """FragileGrasp where the finger kinematics do not reveal contact and the egg survives a chunk.
+
+    On FragileGrasp the 1000 N/m finger servo against a rigid egg stalls the fingers at contact
+    (``observation.state`` shows it as plainly as tactile does) and the servo's lag alone presses
+    ~4 N into the egg, so the egg breaks 1-2 steps after the pads touch.  Here, as with a real
+    stiff, geared gripper closing on a soft object:
+
+    - the egg's contact is compliant (``CONTACT_SOLREF``: ~1.5 kN/m), so the fingers keep closing
+      at ~90 % of their free speed while the force builds;
+    - the finger servo is stiff (``FINGER_KP``, 20x the stock Panda's), so its position lag says
+      next to nothing about the force;
+    - the finger target moves 0.5 mm a step (``grip_speed``), so the force grows ~0.7 N a step
+      and crossing BREAK_N takes >= 10 steps after the pads first read 1 N: a whole 8-action chunk;
+    - the fingers start pre-shaped at PRESHAPE_Q (just wider than the largest egg), so the slow
+      close still fits the episode.
+
+    Hidden, success and failures as in FragileGrasp (the egg's half-width; broken / dropped)."""
+
+    name = "SoftGrasp"
+    instruction = "pick up the soft egg gently and place it on the dish"
+    horizon = 130
+    grip_speed = GRIP_SPEED / 4  # 0.5 mm of finger target per control step
+    FINGER_KP = 20000.0  # N/m per finger (stock Panda 1000)
+    FINGER_DAMPING = 500.0  # N s/m per finger joint (stock 100)
+    CONTACT_SOLREF = (0.117, 0.3)  # MuJoCo (timeconst, dampratio) of the egg's contacts: compliant
+    PRESHAPE_Q = 0.033  # m per finger at reset (the largest egg touches at 0.0305)
+    # 10 mm between the classes' middles (FragileGrasp: 8): squeezing a large egg to a small one's
+    # grip must crack it through the compliance too
+    SIZES = ((0.018, 0.020), (0.028, 0.030))
+
+    def setup_references(self, env):
+        super().setup_references(env)
+        m = env.sim.model
+        for name in env.robot.gripper["right"].actuators:
+            a = m.actuator_name2id(name)
+            m.actuator_gainprm[a][0] = self.FINGER_KP  # position servo: force = kp (ctrl - q)
+            m.actuator_biasprm[a][1] = -self.FINGER_KP
+            m.dof_damping[m.jnt_dofadr[m.actuator_trnid[a][0]]] = self.FINGER_DAMPING
+        m.geom_solref[self.collision_geom] = self.CONTACT_SOLREF
+        m.geom_solmix[self.collision_geom] = 1e3  # the egg's solref wins over the pad's in the mix
+
+    def status(self, env) -> Status:
+        """FragileGrasp's, and "dropped" when the gripper rose from the egg without it: the stiff
+        fingers never brush an egg they close short of, so it stays where it lay."""
+        status = super().status(env)
+        if status.done or not self.progress.get("reached"):
+            return status
+        pos, _ = self.object_pose(env)
+        rest_z = TABLE_TOP_Z + self.NOMINAL  # the body rests at one height whatever w
+        left_behind = pos[2] < rest_z + 0.01 and env.eef_pos[2] > rest_z + 0.05
+        if left_behind and np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.egg_geoms)) <= 1e-6:
+            return Status(failure="dropped", done=True)
+        return status
+
+    def _reset_gripper(self, env) -> None:
+        """Fingers and their target at +-PRESHAPE_Q (robosuite maps the command c to
+        ctrl = centre + FINGER_HALF_RANGE c per finger)."""
+        c = (self.PRESHAPE_Q - FINGER_HALF_RANGE) / FINGER_HALF_RANGE
+        env.robot.gripper["right"].current_action = np.array([c, -c])
+        env.sim.data.qpos[env.robot._ref_gripper_joint_pos_indexes["right"]] = [self.PRESHAPE_Q, -self.PRESHAPE_Q]
+        env.sim.data.qvel[env.robot._ref_gripper_joint_vel_indexes["right"]] = 0.0
+
+
+# ----------------------------------------------------------------------------------------------
 class BoardWipe(Task):
     """Wipe five marks off a board with the closed gripper, pressing within a force band.
 
@@ -458,4 +527,4 @@ class BoardWipe(Task):
                 "wiped": bool(self.wiped.any())}
 
 
-TASKS: dict[str, type[Task]] = {t.name: t for t in (SortByWeight, FragileGrasp, BoardWipe)}
+TASKS: dict[str, type[Task]] = {t.name: t for t in (SortByWeight, FragileGrasp, BoardWipe, SoftGrasp)}
