@@ -107,7 +107,7 @@ def test_gym_make_by_id_and_by_module_path():
 
 
 def test_unknown_task_names_the_known_ones():
-    with pytest.raises(KeyError, match="known tasks: BoardWipe, FragileGrasp, SortByWeight.*did you mean 'SortByWeight'"):
+    with pytest.raises(KeyError, match="known tasks: BoardWipe, FragileGrasp, SoftGrasp, SortByWeight.*did you mean 'SortByWeight'"):
         make_task("SortByWieght")
 
 
