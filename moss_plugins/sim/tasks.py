@@ -377,7 +377,8 @@ class SoftGrasp(FragileGrasp):
     horizon = 130
     grip_speed = GRIP_SPEED / 4  # 0.5 mm of finger target per control step
     FINGER_KP = 20000.0  # N/m per finger (stock Panda 1000)
-    FINGER_DAMPING = 500.0  # N s/m per finger joint (stock 100)
+    FINGER_DAMPING = 2000.0  # N s/m per finger joint (stock 100): the stock 0.1 s time constant kp / c
+    FINGER_FORCE = 100.0  # N, the actuators' force limit (stock 20; the Franka Hand holds 70 N continuous)
     CONTACT_SOLREF = (0.117, 0.3)  # MuJoCo (timeconst, dampratio) of the egg's contacts: compliant
     PRESHAPE_Q = 0.033  # m per finger at reset (the largest egg touches at 0.0305)
     # 10 mm between the classes' middles (FragileGrasp: 8): squeezing a large egg to a small one's
@@ -392,6 +393,7 @@ class SoftGrasp(FragileGrasp):
             m.actuator_gainprm[a][0] = self.FINGER_KP  # position servo: force = kp (ctrl - q)
             m.actuator_biasprm[a][1] = -self.FINGER_KP
             m.dof_damping[m.jnt_dofadr[m.actuator_trnid[a][0]]] = self.FINGER_DAMPING
+            m.actuator_forcerange[a] = (-self.FINGER_FORCE, self.FINGER_FORCE)
         m.geom_solref[self.collision_geom] = self.CONTACT_SOLREF
         m.geom_solmix[self.collision_geom] = 1e3  # the egg's solref wins over the pad's in the mix
 
