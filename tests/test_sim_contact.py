@@ -151,8 +151,8 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
 
 @pytest.mark.parametrize("large", [False, True])
 def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
-    """Closing on a SoftGrasp egg, the fingers never slow below the stall speed before it breaks
-    and it breaks more than a chunk after the pads first read TOUCH_N; on FragileGrasp the
+    """Closing on a SoftGrasp egg, the fingers keep their free closing speed (target step x 20 Hz,
+    within 15 %) until it breaks, and it breaks more than a chunk after the pads first read TOUCH_N; on FragileGrasp the
     fingers stall and the egg breaks within the chunk.  Tactile stays inside its range."""
     bound = REGISTRY.get("modalities", "tactile").range.bounds(30)
     seen = {}
@@ -166,10 +166,12 @@ def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
         assert frames[-1]["broken"], task  # squeezing on breaks every egg
         touch = next(i for i, f in enumerate(frames) if f["touch"])
         stalled = [f["speed"].min() < STALL_FRACTION * free for f in frames[touch:]]
-        seen[task] = {"window": len(frames) - 1 - touch, "stalled": any(stalled)}
+        change = max(abs(f["speed"].min() / free - 1.0) for f in frames[touch:])  # against the free closing speed
+        seen[task] = {"window": len(frames) - 1 - touch, "stalled": any(stalled), "speed_change": change}
         assert np.all(np.abs(np.stack([f["raw"] for f in frames])) <= np.asarray(bound)), task
     assert seen["FragileGrasp"]["stalled"] and seen["FragileGrasp"]["window"] < CHUNK, seen
     assert not seen["SoftGrasp"]["stalled"] and seen["SoftGrasp"]["window"] > CHUNK, seen
+    assert seen["SoftGrasp"]["speed_change"] < 0.15 < seen["FragileGrasp"]["speed_change"], seen
 
 
 @pytest.mark.parametrize("task", ["FragileGrasp", "SoftGrasp"])
