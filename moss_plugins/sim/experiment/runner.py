@@ -302,7 +302,7 @@ def training_steps(exp: Experiment) -> dict[str, dict[str, int]]:
                 "stage2": int(doc["experts"][e]["stage2_steps"])} for e in experts}
 
 
-def run_budget(exp: Experiment, data: Path) -> dict[str, Any]:
+def run_budget(exp: Experiment, data: Path, tick: Callable[[], None] | None = None) -> dict[str, Any]:
     """Pilot pretraining per expert (at pretrain_max_steps), pilot fine-tunes from it (at the
     stage maxima), the rule on their validation curves -> OUT/budget.json + plots/budget_<expert>.png."""
     from moss_core.recipe.validation import read_curve
@@ -325,7 +325,7 @@ def run_budget(exp: Experiment, data: Path) -> dict[str, Any]:
                                            cfg, v, v.seeds[0], pre[v.expert] / "final", b["stage1_max_steps"],
                                            b["stage2_max_steps"]))) for v in exp.pilots]),
     ):
-        results = _run_parallel(jobs, exp.workers, what)
+        results = _run_parallel(jobs, exp.workers, what, tick)
         failed += [f"{name} ({type(r).__name__}: {r})" for name, r in results.items() if isinstance(r, Exception)]
         if failed:
             raise ExperimentError(f"budget: pilot run(s) failed: {'; '.join(failed)}; {out / BUDGET_FILE} not written")
@@ -342,7 +342,40 @@ def run_budget(exp: Experiment, data: Path) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------- phases
-def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: str) -> dict[str, Any]:
+class PhaseTimings:
+    """Wall seconds per phase in ``OUT/timings.json``, summed over the pieces of a resumed run.
+
+    The running phase's time so far is written again after every finished job (``tick``), so a
+    piece killed outright (SIGKILL at a session's end, where no ``finally`` runs) loses only the
+    time since its last finished job, not the whole piece.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.seconds: dict[str, float] = json.loads(path.read_text()) if path.exists() else {}
+        self._running: tuple[str, float, float] | None = None  # (phase, seconds before this piece, t0)
+
+    def run(self, name: str, fn: Callable[[], Any]) -> Any:
+        self._running = (name, self.seconds.get(name, 0.0), time.perf_counter())
+        try:
+            return fn()
+        finally:  # also a stopped (Ctrl-C) piece of a resumed run counts
+            self.tick()
+            self._running = None
+
+    def tick(self) -> None:
+        """Write the running phase's time so far (a no-op outside a phase)."""
+        if self._running is None:
+            return
+        name, before, t0 = self._running
+        self.seconds[name] = before + time.perf_counter() - t0
+        atomic_write_json(self.path, self.seconds)
+
+
+def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: str,
+                  tick: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Run ``(name, fn, args)`` jobs on ``workers`` processes; {name: result or the exception}.
+    ``tick`` is called after every finished job (PhaseTimings.tick)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     results: dict[str, Any] = {}
@@ -362,6 +395,8 @@ def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: s
                         results[name] = exc
                         console.print(f"[red]{what} job {name} failed:[/] {type(exc).__name__}: {exc}")
                     bar.update(task, advance=1, description=name)
+                    if tick is not None:
+                        tick()
             except BaseException:  # stopped (Ctrl-C): the queued jobs do not start; a re-run resumes
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
@@ -370,15 +405,8 @@ def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: s
 
 def run_experiment(exp: Experiment) -> Path:
     cfg, out = exp.config, exp.out
-    timings: dict[str, float] = json.loads((out / "timings.json").read_text()) if (out / "timings.json").exists() else {}
-
-    def phase(name: str, fn: Callable[[], Any]) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return fn()
-        finally:  # also a stopped (Ctrl-C) piece of a resumed run counts
-            timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-            atomic_write_json(out / "timings.json", timings)
+    timings = PhaseTimings(out / "timings.json")
+    phase, tick = timings.run, timings.tick
 
     data = out / "data"
     c = cfg["collect"]
@@ -387,11 +415,11 @@ def run_experiment(exp: Experiment) -> Path:
     done = set(json.loads(collected.read_text())) if collected.exists() else set()
     jobs = [] if done >= set(exp.tasks) else [
         ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))]
-    phase("collect", lambda: _run_parallel(jobs, 1, "collect"))
+    phase("collect", lambda: _run_parallel(jobs, 1, "collect", tick))
 
     if "budget" in cfg:
         console.rule("budget: pilot runs, steps from validation loss")
-        phase("budget", lambda: run_budget(exp, data))
+        phase("budget", lambda: run_budget(exp, data, tick))
     steps = training_steps(exp)  # refuses without budget.json when the budget phase sets the steps
 
     experts = sorted({v.expert for v in exp.variants})
@@ -399,7 +427,7 @@ def run_experiment(exp: Experiment) -> Path:
     phase("pretrain", lambda: _run_parallel(
         [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
           pretrain_overrides(cfg, steps[e]["pretrain"])))
-         for e in experts], exp.workers, "pretrain"))
+         for e in experts], exp.workers, "pretrain", tick))
 
     jobs = []
     for v in exp.variants:
@@ -409,7 +437,7 @@ def run_experiment(exp: Experiment) -> Path:
             jobs.append((v.run_name(seed), train_job,
                          (cfg["experts"][v.expert]["recipe"], str(data), str(out / "runs" / v.run_name(seed)), overrides)))
     console.rule(f"fine-tune {len(jobs)} runs")
-    phase("finetune", lambda: _run_parallel(jobs, exp.workers, "fine-tune"))
+    phase("finetune", lambda: _run_parallel(jobs, exp.workers, "fine-tune", tick))
 
     ev = cfg["eval"]
     results_dir = out / "results"
@@ -437,9 +465,9 @@ def run_experiment(exp: Experiment) -> Path:
                                  (str(out / "runs" / v.run_name(v.seeds[0]) / "final"), task, 1, int(ev["seed"]),
                                   int(ev.get("n_action_steps", 8)), "", str(rrd) + ".json", str(rrd))))
     console.rule(f"evaluate {len(jobs)} jobs")
-    phase("evaluate", lambda: _run_parallel(jobs, exp.workers, "evaluate"))
+    phase("evaluate", lambda: _run_parallel(jobs, exp.workers, "evaluate", tick))
 
     console.rule("report")
     from moss_plugins.sim.experiment.report import write_experiment_report
 
-    return phase("report", lambda: write_experiment_report(exp, timings))
+    return phase("report", lambda: write_experiment_report(exp, timings.seconds))

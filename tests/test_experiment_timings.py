@@ -1,0 +1,59 @@
+"""`OUT/timings.json` keeps the wall time of every piece of a resumed experiment, including a piece
+that was killed outright (no ``finally`` runs): the running phase's time is on disk after every
+finished job."""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+from moss_plugins.sim.experiment.runner import PhaseTimings, _run_parallel
+
+KILLED_PIECE = """
+import os, sys, time
+from pathlib import Path
+from moss_plugins.sim.experiment.runner import PhaseTimings
+t = PhaseTimings(Path(sys.argv[1]))
+def piece():
+    time.sleep(0.3)   # one finished job ...
+    t.tick()
+    os._exit(9)       # ... then killed outright, like a session's end
+t.run("evaluate", piece)
+"""
+
+
+def test_a_killed_piece_keeps_its_time_up_to_its_last_finished_job(tmp_path):
+    path = tmp_path / "timings.json"
+    path.write_text(json.dumps({"collect": 5.0, "evaluate": 100.0}))  # an earlier, finished piece
+    r = subprocess.run([sys.executable, "-c", KILLED_PIECE, str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 9, r.stderr
+    seconds = json.loads(path.read_text())
+    assert seconds["collect"] == 5.0
+    assert 100.3 <= seconds["evaluate"] < 110.0  # the earlier piece plus the killed one's finished job
+
+
+def test_pieces_add_up_and_a_stopped_piece_counts(tmp_path):
+    path = tmp_path / "timings.json"
+    PhaseTimings(path).run("finetune", lambda: time.sleep(0.05))
+
+    def stopped():
+        time.sleep(0.05)
+        raise KeyboardInterrupt
+
+    t = PhaseTimings(path)
+    try:
+        t.run("finetune", stopped)
+    except KeyboardInterrupt:
+        pass
+    seconds = json.loads(path.read_text())
+    assert 0.1 <= seconds["finetune"] < 5.0
+    t.tick()  # outside a phase: nothing changes
+    assert json.loads(path.read_text()) == seconds
+
+
+def test_run_parallel_ticks_after_every_job():
+    ticks = []
+    results = _run_parallel([(f"job{i}", os.getpid, ()) for i in range(3)], 2, "test", lambda: ticks.append(1))
+    assert len(results) == 3 and all(isinstance(v, int) for v in results.values())
+    assert len(ticks) == 3
