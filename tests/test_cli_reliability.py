@@ -33,6 +33,7 @@ def one_error_line(res, needle):
     assert needle in lines[0], lines[0]
 
 
+@pytest.mark.slow  # moss build three times in processes
 def test_build_out_refuses_a_model_or_run_and_force_replaces(tmp_path, moss_cli):
     out = tmp_path / "model"
     args = ["build", "--embodiment", "robosuite_panda", "--modalities", "torque", "--expert", "pi0", "--out", str(out)]
@@ -87,6 +88,7 @@ def test_embodiment_dims_must_be_positive_integers(tmp_path, value, shown):
         EmbodimentSpec.from_toml(path)
 
 
+@pytest.mark.slow  # the real entry point, in a process
 def test_a_bad_embodiment_file_through_the_cli(tmp_path):  # the real entry point: exit code 2
     path = tmp_path / "arm.toml"
     path.write_text('name = "arm"\n[action]\ndim = -2\n[state]\ndim = 3\n')

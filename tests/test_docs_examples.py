@@ -72,6 +72,7 @@ def test_command_plugin_adds_its_command_and_prints_the_sensors():
     assert result.output.splitlines() == ["tactile  30-d  15 Hz", "torque  7-d  15 Hz"]
 
 
+@pytest.mark.slow  # robosuite episode
 def test_sensor_adapter_feeds_the_simulator(proximity):
     from moss_plugins.sim.env import MossSimEnv
 

@@ -102,6 +102,7 @@ def test_raising_adapter_is_one_cli_line_naming_the_plugin(tmp_path):
     assert "modality 'faulty' (package moss-faulty" in line and "bus timeout" in line
 
 
+@pytest.mark.slow  # a robosuite evaluation
 def test_evaluation_runs_on_one_torch_thread_and_restores(monkeypatch):
     import torch
 

@@ -4,30 +4,26 @@ finished job."""
 
 import json
 import os
-import subprocess
-import sys
 import time
 
 from moss_plugins.sim.experiment.runner import PhaseTimings, _run_parallel
 
-KILLED_PIECE = """
-import os, sys, time
-from pathlib import Path
-from moss_plugins.sim.experiment.runner import PhaseTimings
-t = PhaseTimings(Path(sys.argv[1]))
-def piece():
-    time.sleep(0.3)   # one finished job ...
-    t.tick()
-    os._exit(9)       # ... then killed outright, like a session's end
-t.run("evaluate", piece)
-"""
-
-
 def test_a_killed_piece_keeps_its_time_up_to_its_last_finished_job(tmp_path):
     path = tmp_path / "timings.json"
     path.write_text(json.dumps({"collect": 5.0, "evaluate": 100.0}))  # an earlier, finished piece
-    r = subprocess.run([sys.executable, "-c", KILLED_PIECE, str(path)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 9, r.stderr
+    pid = os.fork()
+    if pid == 0:  # the piece: one finished job, then killed outright (no finally runs), like a session's end
+        t = PhaseTimings(path)
+
+        def piece():
+            time.sleep(0.3)
+            t.tick()
+            os._exit(9)
+
+        t.run("evaluate", piece)
+        os._exit(0)  # not reached
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 9
     seconds = json.loads(path.read_text())
     assert seconds["collect"] == 5.0
     assert 100.3 <= seconds["evaluate"] < 110.0  # the earlier piece plus the killed one's finished job

@@ -99,6 +99,7 @@ def test_force_has_no_robosuite_adapter_and_says_so():
     assert msg == "modality 'force' has no sensor adapter for 'robosuite'; it has: (none)"
 
 
+@pytest.mark.slow  # robosuite episodes of the kit's check
 def test_a_sound_throwaway_adapter_passes():
     check_sensor_adapter(_spec(EefHeight), task="BoardWipe", seed=1)
 
@@ -167,6 +168,7 @@ def test_a_range_the_readings_fit_passes():
     check_sensor_adapter(_ranged(_spec(EefHeight, units="m"), 0.5))
 
 
+@pytest.mark.slow  # robosuite episode
 def test_demonstration_flags_contact_and_sim_env_takes_an_uninstalled_spec():
     spec = _spec(EefHeight, name="eef_height")
     with sim_env("SortByWeight", [spec]) as env:

@@ -27,6 +27,7 @@ def sort_env():
     env.close()
 
 
+@pytest.mark.slow  # robosuite episode: grasp, lift, hold
 def test_held_block_never_reads_more_than_twice_the_finger_force(sort_env):
     """Every frame in which the block hangs in the grip (held still after the lift, then carried):
     no tactile unit reads more than 2x what a finger actuator can push, before saturation.

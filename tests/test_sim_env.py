@@ -24,6 +24,7 @@ def test_check_env_passes(env):
     check_env(env, skip_render_check=True)
 
 
+@pytest.mark.slow  # robosuite episodes: two expert runs per task
 def test_expert_succeeds_and_info_is_complete(env):
     for seed in (0, 1):
         info = run_expert(env, seed=seed)
@@ -111,6 +112,7 @@ def test_unknown_task_names_the_known_ones():
         make_task("SortByWieght")
 
 
+@pytest.mark.slow  # robosuite offscreen rendering
 def test_rendered_frames_when_offscreen_gl_works():
     try:
         env = MossSimEnv("SortByWeight", render=True, camera_size=32)

@@ -131,8 +131,8 @@ class StallingPolicy:
         return SimpleNamespace(actions=a[None], futures={}, attention=None)
 
 
-@pytest.mark.parametrize("name", [n if n == "SortByWeight" else pytest.param(n, marks=pytest.mark.slow)
-                                  for n in sorted(TASKS)])  # slow: robosuite episodes (one task stays fast)
+@pytest.mark.slow  # robosuite episodes
+@pytest.mark.parametrize("name", sorted(TASKS))
 def test_progress_latches_phases_in_order_and_says_where_a_timeout_stalled(name):
     env = MossSimEnv(name)
     try:
