@@ -46,6 +46,7 @@ def fragile_env(request):
     env.close()
 
 
+@pytest.mark.slow  # robosuite episode
 def test_the_trap_catches_the_privileged_expert(fragile_env):
     """The privileged expert reads the width at its first action: the trap fires (so the probe
     test below can fail)."""
@@ -53,6 +54,7 @@ def test_the_trap_catches_the_privileged_expert(fragile_env):
         run_expert(fragile_env, seed=0)
 
 
+@pytest.mark.slow  # robosuite episodes
 @pytest.mark.parametrize("reactive, decide_every", [("proprio", 1), ("tactile", 1), ("tactile", 8)])
 def test_probes_never_read_the_hidden_width(fragile_env, reactive, decide_every):
     info = run_expert(fragile_env, seed=0, reactive=reactive, decide_every=decide_every)
@@ -85,6 +87,7 @@ def test_contact_signals_read_their_own_observation_only():
     assert not touch(_obs(stalled, tactile=0.5 * pressed.reshape(-1)))
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_chunked_probe_decides_only_at_chunk_starts(fragile_env):
     """With decide_every=8 the grip command changes from CLOSE to HOLD only on a step t = 8k."""
     switches = []
@@ -109,11 +112,12 @@ def test_chunked_probe_decides_only_at_chunk_starts(fragile_env):
     (dict(reactive="tactile", decide_every=0), "decide_every must be a positive int"),
     (dict(decide_every=8), "needs reactive="),
 ])
-def test_bad_probe_options_are_named(fragile_env, kwargs, needle):
+def test_bad_probe_options_are_named(kwargs, needle):
     with pytest.raises(ValueError, match=needle):
-        FragileExpert(fragile_env, **kwargs)
+        FragileExpert(None, **kwargs)  # refused before the env is touched
 
 
+@pytest.mark.slow  # a robosuite env
 def test_probes_exist_only_where_the_expert_has_them():
     env = MossSimEnv("SortByWeight")
     try:
@@ -149,6 +153,7 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
     return frames
 
 
+@pytest.mark.slow  # robosuite episodes on two tasks
 @pytest.mark.parametrize("large", [False, True])
 def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
     """Closing on a SoftGrasp egg, the fingers keep their free closing speed (target step x 20 Hz,
@@ -174,6 +179,7 @@ def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
     assert seen["SoftGrasp"]["speed_change"] < 0.15 < seen["FragileGrasp"]["speed_change"], seen
 
 
+@pytest.mark.slow  # robosuite episodes
 @pytest.mark.parametrize("task", ["FragileGrasp", "SoftGrasp"])
 def test_width_stays_out_of_state_through_the_approach(task):
     """One scene, two egg widths (the collision ellipsoid re-sized to the other class, as reset does),
