@@ -361,16 +361,19 @@ class SoftGrasp(FragileGrasp):
     ~4 N into the egg, so the egg breaks 1-2 steps after the pads touch.  Here, as with a real
     stiff, geared gripper closing on a soft object:
 
-    - the egg's contact is compliant (``CONTACT_SOLREF``: ~1.5 kN/m), so the fingers keep closing
-      at ~90 % of their free speed while the force builds;
-    - the finger servo is stiff (``FINGER_KP``, 20x the stock Panda's), so its position lag says
-      next to nothing about the force;
-    - the finger target moves 0.5 mm a step (``grip_speed``), so the force grows ~0.7 N a step
-      and crossing BREAK_N takes >= 10 steps after the pads first read 1 N: a whole 8-action chunk;
+    - the egg's contact is compliant (``CONTACT_SOLREF``: ~1 kN/m), so the fingers keep closing
+      at ~95 % of their free speed while the force builds;
+    - the finger drive is stiff and damped (``FINGER_KP`` 20x, ``FINGER_DAMPING`` 20x the stock
+      Panda's: the same 0.1 s time constant; ``FINGER_FORCE`` so it never saturates), so the
+      finger moves smoothly and its position lag (F / kp) says next to nothing about the force;
+    - the finger target moves 0.5 mm a step (``grip_speed``), so the force grows ~0.5 N a step
+      and crossing BREAK_N takes 14-15 steps after the pads first read 1 N: more than a chunk;
     - the fingers start pre-shaped at PRESHAPE_Q (just wider than the largest egg), so the slow
-      close still fits the episode.
+      close still fits the episode; the size classes sit 10 mm apart, so a blind squeeze sized
+      for a small egg still cracks a large one through the compliance.
 
-    Hidden, success and failures as in FragileGrasp (the egg's half-width; broken / dropped)."""
+    Hidden, success and failures as in FragileGrasp (the egg's half-width; broken / dropped, and
+    dropped also when the gripper rises from an egg it never held)."""
 
     name = "SoftGrasp"
     instruction = "pick up the soft egg gently and place it on the dish"
