@@ -156,8 +156,8 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
 @pytest.mark.slow  # robosuite episodes on two tasks
 @pytest.mark.parametrize("large", [False, True])
 def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
-    """Closing on a SoftGrasp egg, the fingers keep their free closing speed (target step x 20 Hz,
-    within 15 %) until it breaks, and it breaks more than a chunk after the pads first read TOUCH_N; on FragileGrasp the
+    """Closing on a SoftGrasp egg, the fingers keep their free closing speed (within 15 % of the
+    fastest before the touch) until it breaks, and it breaks more than a chunk after the pads first read TOUCH_N; on FragileGrasp the
     fingers stall and the egg breaks within the chunk.  Tactile stays inside its range."""
     bound = REGISTRY.get("modalities", "tactile").range.bounds(30)
     seen = {}
@@ -171,7 +171,9 @@ def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
         assert frames[-1]["broken"], task  # squeezing on breaks every egg
         touch = next(i for i, f in enumerate(frames) if f["touch"])
         stalled = [f["speed"].min() < STALL_FRACTION * free for f in frames[touch:]]
-        change = max(abs(f["speed"].min() / free - 1.0) for f in frames[touch:])  # against the free closing speed
+        # against the fastest the fingers closed before the touch (the drive accelerates over ~0.3 s)
+        fastest = max(f["speed"].min() for f in frames[:touch])
+        change = max(abs(f["speed"].min() / fastest - 1.0) for f in frames[touch:])
         seen[task] = {"window": len(frames) - 1 - touch, "stalled": any(stalled), "speed_change": change}
         assert np.all(np.abs(np.stack([f["raw"] for f in frames])) <= np.asarray(bound)), task
     assert seen["FragileGrasp"]["stalled"] and seen["FragileGrasp"]["window"] < CHUNK, seen
