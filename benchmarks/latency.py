@@ -40,6 +40,7 @@ import statistics
 import time
 from contextlib import nullcontext
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from rich.console import Console
@@ -140,6 +141,30 @@ def sample_flops(model, batch, cached: bool) -> int:
     return counter.get_total_flops()
 
 
+def warn_if_busy(console: Console) -> float:
+    """The 1-minute load average, with a warning above 0.5: timings from a busy machine are not fit to publish."""
+    load = os.getloadavg()[0]
+    if load > 0.5:
+        console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: the machine is busy, these timings "
+                      "are not fit to publish")
+    return load
+
+
+def time_interleaved(cases, repeats: int, full_repeats: int, console: Console) -> None:
+    """``repeats`` rounds of one chunk of every case (``.run()``, ms appended to ``.times``), in a
+    shuffled order per round so a slow spell hits all cases alike; full-size cases only in the
+    first ``full_repeats`` rounds."""
+    rng = random.Random(0)
+    with console.status("timing (interleaved rounds)..."):
+        for r in range(repeats):
+            order = [c for c in cases if c.size != "full" or r < full_repeats]
+            rng.shuffle(order)
+            for c in order:
+                t0 = time.perf_counter()
+                c.run()
+                c.times.append((time.perf_counter() - t0) * 1e3)
+
+
 def memory_kv_cases(args, emb, meta: bool, full_streams=None):
     """The --kv-* cases: (size, h_t source, S, streams, model, batch) for gr00t_n15 at batch 1,
     small (and full unless --no-full) size, the lowdim h_t and a VLM-sized one of --kv-tokens.
@@ -183,9 +208,7 @@ def memory_kv_flops(args, emb, console: Console) -> None:
 def memory_kv_latency(args, emb, console: Console) -> None:
     """--kv-latency: ms per chunk of gr00t_n15 with and without the memory K/V cache, interleaved
     (same model, same batch: ``sample(cache_static=True)`` against ``cache_static=False``)."""
-    load = os.getloadavg()[0]
-    if load > 0.5:
-        console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: not fit to publish")
+    load = warn_if_busy(console)
     torch.set_num_threads(args.threads)
     cases = []
     with console.status("building and warming up..."):
@@ -195,25 +218,16 @@ def memory_kv_latency(args, emb, console: Console) -> None:
                                                                     cache_static=c)
                 for _ in range(args.warmup):
                     run()
-                cases.append({"size": size, "backbone": backbone, "S": S, "streams": n, "cached": cached,
-                              "run": run, "times": []})
-    rng = random.Random(0)
-    with console.status("timing (interleaved rounds)..."):
-        for r in range(args.repeats):
-            order = [c for c in cases if c["size"] != "full" or r < args.full_repeats]
-            rng.shuffle(order)
-            for c in order:
-                t0 = time.perf_counter()
-                c["run"]()
-                c["times"].append((time.perf_counter() - t0) * 1e3)
+                cases.append(SimpleNamespace(size=size, backbone=backbone, S=S, streams=n, cached=cached, run=run, times=[]))
+    time_interleaved(cases, args.repeats, args.full_repeats, console)
     rows = []
     print(f"ms per chunk, gr00t_n15, batch 1, {args.threads} thread(s), median of interleaved rounds "
           f"(load {load:.2f} at start)\n\n| size | h_t | S | streams | ms no cache | ms cache | no cache / cache |\n"
           "|---|---|---|---|---|---|---|")
     for off, on in zip(cases[::2], cases[1::2]):
-        a, b = statistics.median(off["times"]), statistics.median(on["times"])
-        rows.append({k: off[k] for k in ("size", "backbone", "S", "streams")} | {"ms_uncached": a, "ms_cached": b})
-        print(f"| {off['size']} | {off['backbone']} | {off['S']} | {'+' + str(off['streams']) if off['streams'] else 'bare'} | "
+        a, b = statistics.median(off.times), statistics.median(on.times)
+        rows.append({k: getattr(off, k) for k in ("size", "backbone", "S", "streams")} | {"ms_uncached": a, "ms_cached": b})
+        print(f"| {off.size} | {off.backbone} | {off.S} | {'+' + str(off.streams) if off.streams else 'bare'} | "
               f"{a:.1f} | {b:.1f} | {a / b:.2f} |")
     atomic_write_json(args.kv_out.with_name("memory_kv_latency.json"),
                       {"torch": torch.__version__, "threads": args.threads, "load_average": load, "rows": rows})
@@ -270,10 +284,7 @@ def main() -> None:
             ap.error(f"--kv-tokens must be >= 1, got {args.kv_tokens}")
         (memory_kv_latency if args.kv_latency else memory_kv_flops)(args, embodiment_with_four_sensors(), console)
         return
-    load = os.getloadavg()[0]
-    if load > 0.5:
-        console.print(f"[bold red]warning:[/] load average {load:.2f} > 0.5: the machine is busy, these timings "
-                      "are not fit to publish")
+    load = warn_if_busy(console)
     torch.set_num_threads(args.threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     emb = embodiment_with_four_sensors()
@@ -283,15 +294,7 @@ def main() -> None:
             build_case(c, emb, device, flop_cache)
             for _ in range(args.warmup):
                 c.run()
-    rng = random.Random(0)
-    with console.status("timing (interleaved rounds)..."):
-        for r in range(args.repeats):
-            order = [c for c in cases if c.size != "full" or r < args.full_repeats]
-            rng.shuffle(order)
-            for c in order:
-                t0 = time.perf_counter()
-                c.run()
-                c.times.append((time.perf_counter() - t0) * 1e3)
+    time_interleaved(cases, args.repeats, args.full_repeats, console)
     bare = {c.key: c for c in cases if c.streams == 0}
     bare.update({(c.expert, c.size, c.batch, m): c for c in cases if c.streams == 0
                  for m in ("fused", "fused compiled")})  # the bare expert has no fused variant

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from moss_core.registry import REGISTRY
-from moss_plugins.sim.demonstrators import (CONTACT_SIGNALS, CONTROL_HZ, MOVING_SPEED, STALL_FRACTION, STALL_SPEED,
-                                            TOUCH_N, FragileExpert, make_expert, run_expert)
+from moss_plugins.sim.demonstrators import (CONTACT_SIGNALS, CONTROL_HZ, STALL_FRACTION,
+                                            TOUCH_N, FingerStall, FragileExpert, make_expert, run_expert)
 from moss_plugins.sim.env import MossSimEnv
 from moss_plugins.sim.scene import FINGER_HALF_RANGE
 
@@ -67,13 +67,14 @@ def _obs(state=None, tactile=None):
 
 
 def test_contact_signals_read_their_own_observation_only():
+    speeds = FingerStall()  # FragileGrasp's finger step: its thresholds in m/s
     moving = np.zeros(10)
     moving[9] = 1.0  # last executed command: CLOSE
-    moving[7:9] = [-2 * MOVING_SPEED, 2 * MOVING_SPEED]  # both fingers closing fast
+    moving[7:9] = [-2 * speeds.moving_speed, 2 * speeds.moving_speed]  # both fingers closing fast
     starting = moving.copy()
     starting[7:9] = 0.0  # the first CLOSE step: the overdamped fingers have not started
     stalled = moving.copy()
-    stalled[7] = 0.5 * STALL_SPEED
+    stalled[7] = 0.5 * speeds.stall_speed
     held = stalled.copy()
     held[9] = 0.0  # holding: slow fingers are no news
     loud = np.full(30, 100.0)  # tactile must not matter to the proprioceptive signal

@@ -20,20 +20,18 @@ import numpy as np
 from robosuite.utils.transform_utils import mat2quat, quat2axisangle
 
 from moss_plugins.sim.env import HOME_MAT, MossSimEnv
-from moss_plugins.sim.scene import FINGER_HALF_RANGE, OSC_MAX_DELTA, TABLE_TOP_Z
+from moss_plugins.sim.scene import FINGER_HALF_RANGE, GRIP_SPEED, OSC_MAX_DELTA, TABLE_TOP_Z
 from moss_plugins.sim.tasks import START_X, BoardWipe, FragileGrasp, SortByWeight
 
 OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0
 PAD_CONTACT_OFFSET = 0.0005  # finger joint q at which the pad face touches an object of half-width w: q = w + this
 FINGER_SERVO_KP = 1000.0  # N/m, Panda gripper position actuator
-GRIP_STEP = 0.002  # finger target change per control step (FinePandaGripper speed 0.1 x 0.04 m / 2)
+GRIP_STEP = GRIP_SPEED * FINGER_HALF_RANGE  # finger target change per control step: 2 mm (FinePandaGripper)
 CONTROL_HZ = 20
 # Contact thresholds of the observability probes, fixed from the physics before any probe ran:
 # a free finger closes at up to (finger target step) x CONTROL_HZ, 0.04 m/s on FragileGrasp
 # (0.034 m/s measured, the servo lags); "moving" is half of that, "stalled" a quarter.
 MOVING_FRACTION, STALL_FRACTION = 0.5, 0.25
-MOVING_SPEED = MOVING_FRACTION * GRIP_STEP * CONTROL_HZ  # m/s per finger joint, on FragileGrasp
-STALL_SPEED = STALL_FRACTION * GRIP_STEP * CONTROL_HZ
 # a free pad reads 0 N; the egg breaks at a mean pad force of 8 N (FragileGrasp.BREAK_N) and
 # weighs ~0.5 N, so 1 N on a pad is contact, far below breaking
 TOUCH_N = 1.0
