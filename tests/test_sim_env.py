@@ -30,7 +30,8 @@ def test_expert_succeeds_and_info_is_complete(env):
         info = run_expert(env, seed=seed)
         assert info["success"] and info["failure"] == "", (env.task_name, seed, info)
         assert set(env.task.hidden_names) <= set(info["hidden"])
-        assert info["steps"] <= env.horizon <= 130  # short episodes: <= 6.5 s at 20 Hz (SoftGrasp closes slowly)
+        limit = 130 if env.task_name == "SoftGrasp" else 110  # SoftGrasp's fingers close 4x slower
+        assert info["steps"] <= env.horizon <= limit  # short episodes: <= 5.5 s at 20 Hz (SoftGrasp 6.5 s)
 
 
 def test_hidden_value_is_not_in_environment_state(env):
