@@ -3,9 +3,9 @@ policy observes) and SoftGrasp, the FragileGrasp variant whose contact the finge
 
 Probes never read the hidden width (a booby-trapped ``task.hidden`` proves it), their contact
 signals read only their own observation key, and bad options are named.  On SoftGrasp the fingers
-keep moving through the contact and the egg survives a whole chunk after the pads first feel it,
-where on FragileGrasp the fingers stall and the egg breaks within the chunk; the width stays out
-of state and environment_state through the approach."""
+keep moving through the contact and the cup survives a whole chunk after the pads first feel it,
+where on FragileGrasp the fingers stall and the egg breaks within the chunk; on SoftGrasp the width
+changes no observation at all until the pads touch."""
 
 from __future__ import annotations
 
@@ -128,13 +128,13 @@ def test_probes_exist_only_where_the_expert_has_them():
         env.close()
 
 
-# -- SoftGrasp against FragileGrasp: what the fingers show, how long the egg lasts ---------------------
+# -- SoftGrasp against FragileGrasp: what the fingers show, how long the egg / cup lasts --------------
 def _seed_with(env, large: bool) -> int:
     return next(s for s in range(50) if (env.reset(seed=s)[1]["hidden"]["large"] > 0.5) == large)
 
 
 def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
-    """The expert's approach, then CLOSE every step until the egg breaks: per step the sampled
+    """The expert's approach, then CLOSE every step until the object breaks: per step the sampled
     finger speeds, whether tactile feels the touch, the raw tactile, and the pad force."""
     obs, _ = env.reset(seed=seed)
     expert = make_expert(env)
@@ -147,7 +147,7 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
         action[6] = 1.0
         obs, *_ = env.step(action)
         frames.append({"speed": np.abs(obs["observation.state"][7:9]), "touch": CONTACT_SIGNALS["tactile"]()(obs),
-                       "raw": env.raw_readings["tactile"].copy(), "force": env.task._pad_normal(env.sim_env, env.task.egg_geoms),
+                       "raw": env.raw_readings["tactile"].copy(), "force": env.task._pad_normal(env.sim_env, env.task.item_geoms),
                        "broken": env.task.broken})
         if env.task.broken:
             break
@@ -157,7 +157,7 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
 @pytest.mark.slow  # robosuite episodes on two tasks
 @pytest.mark.parametrize("large", [False, True])
 def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
-    """Closing on a SoftGrasp egg, the fingers keep their free closing speed (within 15 % of the
+    """Closing on a SoftGrasp cup, the fingers keep their free closing speed (within 5 % of the
     fastest before the touch) until it breaks, and it breaks more than a chunk after the pads first read TOUCH_N; on FragileGrasp the
     fingers stall and the egg breaks within the chunk.  Tactile stays inside its range."""
     bound = REGISTRY.get("modalities", "tactile").range.bounds(30)
@@ -169,7 +169,7 @@ def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
             free = env.task.grip_speed * FINGER_HALF_RANGE * CONTROL_HZ  # the fingers' free closing speed
         finally:
             env.close()
-        assert frames[-1]["broken"], task  # squeezing on breaks every egg
+        assert frames[-1]["broken"], task  # squeezing on breaks every egg and cup
         touch = next(i for i, f in enumerate(frames) if f["touch"])
         stalled = [f["speed"].min() < STALL_FRACTION * free for f in frames[touch:]]
         # against the fastest the fingers closed before the touch (the drive accelerates over ~0.3 s)
@@ -179,44 +179,87 @@ def test_soft_grasp_hides_contact_from_the_fingers_and_outlasts_a_chunk(large):
         assert np.all(np.abs(np.stack([f["raw"] for f in frames])) <= np.asarray(bound)), task
     assert seen["FragileGrasp"]["stalled"] and seen["FragileGrasp"]["window"] < CHUNK, seen
     assert not seen["SoftGrasp"]["stalled"] and seen["SoftGrasp"]["window"] > CHUNK, seen
-    assert seen["SoftGrasp"]["speed_change"] < 0.15 < seen["FragileGrasp"]["speed_change"], seen
+    assert seen["SoftGrasp"]["speed_change"] < 0.05 < 0.15 < seen["FragileGrasp"]["speed_change"], seen
+
+
+def _approach(env, seed: int) -> list[np.ndarray]:
+    """The expert's actions from reset through the approach and descent (the pads around the object)."""
+    obs, _ = env.reset(seed=seed)
+    expert = make_expert(env)
+    expert.reset()
+    actions = []
+    while expert.i < 2 and len(actions) < 40:
+        actions.append(expert.act(obs))
+        obs, *_ = env.step(actions[-1])
+    return actions
+
+
+def _replay(env, seed: int, large: bool, actions) -> list[tuple[dict, float]]:
+    """One scene with the given class's width (the collision geometry re-sized, as reset does): per
+    step the observation and the largest |force| between any gripper geom and the object over the
+    step's physics substeps."""
+    t, sim_env = env.task, env.sim_env
+    env.reset(seed=seed)
+    t.set_half_width(sim_env, float(np.mean(t.SIZES[int(large)])))
+    sim_env.sim.forward()
+    touch = []
+    hook = lambda: touch.append(float(np.linalg.norm(sim_env.contact_force(t._gripper_geoms(sim_env), t.item_geoms))))  # noqa: E731
+    sim_env.substep_hooks.append(hook)
+    try:
+        frames = []
+        for a in actions:
+            touch.clear()
+            frames.append((env.step(a)[0], max(touch)))
+        return frames
+    finally:
+        sim_env.substep_hooks.remove(hook)
 
 
 @pytest.mark.slow  # robosuite episodes
-@pytest.mark.parametrize("task", ["FragileGrasp", "SoftGrasp"])
-def test_width_stays_out_of_state_through_the_approach(task):
-    """One scene, two egg widths (the collision ellipsoid re-sized to the other class, as reset does),
-    the same approach actions: state and environment_state agree on every frame until the close."""
-    env = MossSimEnv(task)
+def test_soft_grasp_width_changes_no_observation_until_the_pads_touch():
+    """SoftGrasp, one scene, both widths, the same actions (the expert's approach and descent, then
+    CLOSE on and on): nothing of the gripper touches either cup before the pads close on the large
+    one, and until then every observation key agrees to 1e-5 (not bitwise: once a pad comes within
+    the contact margin of the large cup, the zero-force contact changes the solver's iterations,
+    ~1e-7 on the arm; round 5's egg differed by 3 mm here)."""
+    env = MossSimEnv("SoftGrasp")
     try:
-        t = env.task
         seed = _seed_with(env, large=False)
-        obs, _ = env.reset(seed=seed)
-        expert = make_expert(env)
-        expert.reset()
-        actions, small = [], []
-        while expert.i < 2 and len(actions) < 40:  # approach and descend, the pads around the egg
-            actions.append(expert.act(obs))
-            obs, *_ = env.step(actions[-1])
-            small.append(obs)
-        env.reset(seed=seed)
-        w = float(np.mean(t.SIZES[1]))
-        t._resize_geom(env.sim_env, t.collision_geom, [w * t.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - t.NOMINAL])
-        env.sim_env.sim.forward()
-        large = [env.step(a)[0] for a in actions]
-        assert len(actions) > 5
-        for a, b in zip(small, large):
-            assert np.abs(a["observation.state"] - b["observation.state"]).max() < 1e-3
-            assert np.abs(a["observation.environment_state"] - b["observation.environment_state"]).max() < 2e-3
-            assert np.abs(b["observation.tactile"]).max() == 0.0  # the pads have not touched either egg
+        approach = _approach(env, seed)
+        actions = approach + [np.r_[np.zeros(6), 1.0]] * 40  # hold the arm still, close
+        small, large = _replay(env, seed, False, actions), _replay(env, seed, True, actions)
     finally:
         env.close()
+    touch = next(i for i, (_, f) in enumerate(large) if f > 0)
+    assert touch >= len(approach), "the gripper touched the large cup before the close"
+    assert all(f == 0 for _, f in small[:touch])
+    for (a, _), (b, _) in zip(small[:touch], large[:touch]):
+        for key in ("observation.state", "observation.environment_state", "observation.tactile"):
+            np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-5, err_msg=key)
+
+
+@pytest.mark.slow  # robosuite episodes
+def test_fragile_grasp_width_stays_out_of_state_through_the_approach():
+    """FragileGrasp (the decisive run's task, kept as it was) only within 1e-3 / 2e-3: the palm
+    strikes the top of a large egg in the descent and nudges it (docs/simulation.md, round 6)."""
+    env = MossSimEnv("FragileGrasp")
+    try:
+        seed = _seed_with(env, large=False)
+        actions = _approach(env, seed)
+        small, large = _replay(env, seed, False, actions), _replay(env, seed, True, actions)
+    finally:
+        env.close()
+    assert len(actions) > 5
+    for (a, _), (b, _) in zip(small, large):
+        assert np.abs(a["observation.state"] - b["observation.state"]).max() < 1e-3
+        assert np.abs(a["observation.environment_state"] - b["observation.environment_state"]).max() < 2e-3
+        assert np.abs(b["observation.tactile"]).max() == 0.0  # the pads have not touched either egg
 
 
 @pytest.mark.slow  # robosuite episodes: 6 seeds x 4 policies
 def test_soft_grasp_separates_expert_blind_and_the_probes():
     """Privileged expert succeeds; the blind twin fails exactly when it guesses the size class wrong;
-    the proprioceptive probe breaks every egg; the tactile probe deciding once per chunk succeeds."""
+    the proprioceptive probe crushes every cup; the tactile probe deciding once per chunk succeeds."""
     env = MossSimEnv("SoftGrasp")
     try:
         for seed in range(6):

@@ -25,6 +25,7 @@ from moss_plugins.sim.tasks import START_X, BoardWipe, FragileGrasp, SortByWeigh
 
 OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0
 PAD_CONTACT_OFFSET = 0.0005  # finger joint q at which the pad face touches an object of half-width w: q = w + this
+PAD_ABOVE_EEF = 0.0036  # m, the finger pads' centre above the eef site (their boxes reach 8 mm either side)
 FINGER_SERVO_KP = 1000.0  # N/m, Panda gripper position actuator
 GRIP_STEP = GRIP_SPEED * FINGER_HALF_RANGE  # finger target change per control step: 2 mm (FinePandaGripper)
 CONTROL_HZ = 20
@@ -166,6 +167,11 @@ class FragileExpert(WaypointExpert):
     SQUEEZE = 0.0025  # m past contact: ~2-5 N with the 1000 N/m finger servo
     CLOSE_WAIT = 14  # steps the grasp waypoint lasts: the close from fully open, and the squeeze
     APPROACH_GRIP = OPEN  # the gripper command on the way to the egg
+    # the eef's grasp height below the body origin, one for every egg (the body sits at one height;
+    # the egg's equator is w - NOMINAL above it, +-5 mm): a little low, so the pads meet the small
+    # eggs above and the large below it
+    GRASP_BELOW_BODY = 0.004
+    RELEASE_ABOVE_REST = 0.012  # m above where the body rests on the dish (its height is w-independent)
 
     def __init__(self, env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
                  decide_every: int = 1):
@@ -196,11 +202,9 @@ class FragileExpert(WaypointExpert):
             else:
                 w = task.hidden["half_width"]
             self.q_target = w + PAD_CONTACT_OFFSET - self.SQUEEZE
-        # one grasp height for every egg (the body sits at one height; the egg's equator is w - NOMINAL
-        # above it, +-5 mm): a little low, so the pads meet the small eggs above and the large below it
-        grasp_z = pos[2] - 0.004
+        grasp_z = pos[2] - self.GRASP_BELOW_BODY
         up = grasp_z + 0.08
-        dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + task.NOMINAL + 0.012]  # body height is w-independent
+        dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + task.REST_HEIGHT + self.RELEASE_ABOVE_REST]
         return [
             Waypoint(np.r_[pos[:2], grasp_z + 0.04], self.APPROACH_GRIP, tol=0.01),
             Waypoint(np.r_[pos[:2], grasp_z], self.APPROACH_GRIP, tol=0.004, speed=0.015),
@@ -262,9 +266,13 @@ class WipeExpert(WaypointExpert):
 
 class SoftGraspExpert(FragileExpert):
     """FragileExpert for SoftGrasp: the fingers start pre-shaped (kept while approaching) and
-    close at a quarter of the speed; the squeeze goes into the compliant egg."""
+    close at a quarter of the speed; the squeeze goes into the compliant cup."""
 
-    SQUEEZE = 0.0027  # m past contact: ~3 N into the ~1.1 kN/m egg through the 20 kN/m servo
+    SQUEEZE = 0.0027  # m past contact: ~3 N into the ~1.1 kN/m cup through the 20 kN/m servo
+    GRASP_BELOW_BODY = PAD_ABOVE_EEF  # the pads' centre at the cup's mid-height
+    # set the cup down rather than drop it: released 12 mm up, a cup tilted in the grip fell onto the
+    # opening pad's edge (13 N, "broken", on one seed in 20)
+    RELEASE_ABOVE_REST = 0.003
     CLOSE_WAIT = 40  # 25-29 steps of close from the pre-shape to a small egg, then the squeeze
     APPROACH_GRIP = HOLD
 

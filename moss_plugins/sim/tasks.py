@@ -5,8 +5,8 @@ Every task hides one physical quantity that neither the camera nor ``observation
 
     SortByWeight   mass of an identical-looking block        -> place left if light, right if heavy
     FragileGrasp   size of the egg's contact surface           -> grip hard enough to hold, not to crack
-    SoftGrasp      the same, with a compliant egg and a stiff, slow gripper: the fingers do not
-                   stall at contact, so only touch tells it, and there is more than a chunk to react
+    SoftGrasp      a soft cup's width, with a stiff, slow gripper: the fingers do not stall at
+                   contact, so only touch tells it, and there is more than a chunk to react
     BoardWipe      height of the board's top surface           -> press within a force band while wiping
 
 Where a hidden quantity is geometric, the *collision* geometry carries it and the *visual*
@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 from robosuite.models.objects import BoxObject, CylinderObject, MujocoXMLObject
 from robosuite.utils.transform_utils import convert_quat
@@ -139,13 +140,21 @@ class Task:
         return float(np.mean(forces))
 
     def _resize_geom(self, env, gid: int, size, pos=None) -> None:
-        """Resize a box or ellipsoid geom of the compiled model, with its bounding volumes
-        (MuJoCo's broad phase uses geom_rbound and geom_aabb; stale ones miss contacts)."""
+        """Resize a box, ellipsoid or cylinder geom of the compiled model, with its bounding volumes
+        (MuJoCo's broad phase uses geom_rbound and geom_aabb; stale ones miss contacts).
+        size: box half-sizes / ellipsoid semi-axes [3], cylinder (radius, half-height) [2]."""
         m = env.sim.model
         size = np.asarray(size, dtype=float)
-        m.geom_size[gid] = size
-        m._model.geom_aabb[gid] = np.r_[0.0, 0.0, 0.0, size]
-        m.geom_rbound[gid] = float(np.linalg.norm(size)) if m.geom_type[gid] == 6 else float(size.max())
+        kind = int(m.geom_type[gid])
+        if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            r, h = size
+            m.geom_size[gid] = [r, h, 0.0]
+            m._model.geom_aabb[gid] = [0.0, 0.0, 0.0, r, r, h]
+            m.geom_rbound[gid] = float(np.hypot(r, h))
+        else:
+            m.geom_size[gid] = size
+            m._model.geom_aabb[gid] = np.r_[0.0, 0.0, 0.0, size]
+            m.geom_rbound[gid] = float(np.linalg.norm(size)) if kind == mujoco.mjtGeom.mjGEOM_BOX else float(size.max())
         if pos is not None:
             m._model.geom_pos[gid] = pos
             # a geom compiled at its body's frame is flagged "same frame" and its offset ignored
@@ -263,6 +272,34 @@ def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -
     return path
 
 
+def _cup_xml(max_radius: float, half_height: float, visual_radius: float, density: float) -> Path:
+    """MJCF of a cup standing upright: a wall cylinder (its radius resized per episode; compiled at
+    the largest) that the pads squeeze, standing on a foot of one size that alone touches the table,
+    so every cup rests on the same contacts whatever its width; the drawn cylinder has the nominal radius."""
+    # a square foot (flat faces rest without the jitter of a cylinder's rim contacts), inside the
+    # smallest wall; the wall's bottom clears the table by `gap`
+    foot, foot_h, gap = 0.011, 0.001, 0.0005
+    wall_h = half_height - foot_h - gap / 2
+    wall_z = foot_h + gap / 2  # the wall's centre above the body's (its top stays at half_height)
+    xml = f"""<mujoco model="cup">
+  <worldbody><body><body name="object">
+    <geom name="wall" type="cylinder" size="{max_radius} {wall_h}" pos="0 0 {wall_z}" density="{density}"
+          friction="1.2 0.01 0.001" group="0" rgba="1 1 1 0"/>
+    <geom name="foot" type="box" size="{foot} {foot} {foot_h}" pos="0 0 {foot_h - half_height}" density="{density}"
+          friction="1.2 0.01 0.001" group="0" rgba="1 1 1 0"/>
+    <geom name="drawn" type="cylinder" size="{visual_radius} {half_height}" contype="0" conaffinity="0" group="1"
+          mass="0" rgba="0.95 0.9 0.8 1"/>
+  </body>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 -{half_height}" name="bottom_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 {half_height}" name="top_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="{visual_radius} {visual_radius} 0" name="horizontal_radius_site"/>
+  </body></worldbody>
+</mujoco>"""
+    path = CACHE / f"cup_{max_radius:.4f}_{half_height:.4f}_{visual_radius:.4f}_{density:.0f}.xml"
+    atomic_write_text(path, xml)
+    return path
+
+
 EGG_Y = -0.04
 
 
@@ -282,6 +319,7 @@ class FragileGrasp(Task):
     hidden_names = ("half_width",)
     SIZES = ((0.019, 0.021), (0.027, 0.029))  # half-width ranges (m): small, large
     NOMINAL = 0.024
+    REST_HEIGHT = NOMINAL  # the body origin's height above the table at rest, the same for every w
     LENGTH_RATIO = 1.3
     BREAK_N = 8.0
     DISH_XY = np.array([START_X, 0.1])
@@ -293,17 +331,20 @@ class FragileGrasp(Task):
     LIFTED = 0.03  # m above its resting height
 
     def build_objects(self, env):
-        self.egg = MujocoXMLObject(str(_egg_xml(self.NOMINAL, self.SIZES[1][1], self.LENGTH_RATIO)), name="egg", joints=[dict(type="free", damping="0.0005")],
-                                   obj_type="all", duplicate_collision_geoms=False)
+        self.item = self._make_item()  # the object grasped: here the egg
         self.dish = CylinderObject(name="dish", size=[self.DISH_RADIUS, 0.004], rgba=[0.3, 0.5, 0.8, 1], joints=None,
                                    friction=(1.5, 0.005, 0.0001))
         self.dish.get_obj().set("pos", f"{self.DISH_XY[0]} {self.DISH_XY[1]} {TABLE_TOP_Z + 0.004}")
-        return [self.egg, self.dish]
+        return [self.item, self.dish]
+
+    def _make_item(self):
+        return MujocoXMLObject(str(_egg_xml(self.NOMINAL, self.SIZES[1][1], self.LENGTH_RATIO)), name="egg", joints=[dict(type="free", damping="0.0005")],
+                               obj_type="all", duplicate_collision_geoms=False)
 
     def setup_references(self, env):
-        self.object_body_id = env.sim.model.body_name2id(self.egg.root_body)
-        self.egg_geoms = self._object_geoms(env, self.egg)
-        self.collision_geom = env.sim.model.geom_name2id(self.egg.contact_geoms[0])
+        self.object_body_id = env.sim.model.body_name2id(self.item.root_body)
+        self.item_geoms = self._object_geoms(env, self.item)
+        self.collision_geom = env.sim.model.geom_name2id(self.item.contact_geoms[0])
         self.dish_geoms = self._object_geoms(env, self.dish)
         self.table_geom = env.sim.model.geom_name2id("table_collision")
 
@@ -311,19 +352,23 @@ class FragileGrasp(Task):
         large = bool(self.rng.integers(2))
         w = float(self.rng.uniform(*self.SIZES[int(large)]))
         self.hidden = {"half_width": w, "large": float(large)}
-        # ellipsoid semi-axes: x long, y across the pads, z
-        # offset the collision ellipsoid by (w - NOMINAL) so that, resting on the table, the egg's body
-        # (and the drawn nominal mesh) sits at the same height whatever w: its z would give w away
-        self._resize_geom(env, self.collision_geom, [w * self.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - self.NOMINAL])
+        self.set_half_width(env, w)
         xy = self.rng.uniform(-0.005, 0.005, size=2)
-        self._set_free_pose(env, self.egg.joints[0], [START_X + xy[0], EGG_Y + xy[1], TABLE_TOP_Z + self.NOMINAL + 0.001])
+        self._set_free_pose(env, self.item.joints[0], [START_X + xy[0], EGG_Y + xy[1], TABLE_TOP_Z + self.REST_HEIGHT + 0.001])
         self.broken = False
         self.peak_force = 0.0
         self._reset_gripper(env)
         env.sim.forward()
 
+    def set_half_width(self, env, w: float) -> None:
+        """Resize the collision geometry to half-width w (m) across the pads.  The egg's ellipsoid
+        (semi-axes: x long, y across the pads, z) is offset by (w - NOMINAL) so that, resting on the
+        table, the egg's body (and the drawn nominal mesh) sits at the same height whatever w: its z
+        would give w away."""
+        self._resize_geom(env, self.collision_geom, [w * self.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - self.NOMINAL])
+
     def step_update(self, env):
-        f = self._pad_normal(env, self.egg_geoms)
+        f = self._pad_normal(env, self.item_geoms)
         self.peak_force = max(self.peak_force, f)
         if f > self.BREAK_N:
             self.broken = True
@@ -332,13 +377,13 @@ class FragileGrasp(Task):
         if self.broken:
             return Status(failure="broken", done=True)
         pos, _ = self.object_pose(env)
-        touching_gripper = np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.egg_geoms)) > 1e-6
+        touching_gripper = np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.item_geoms)) > 1e-6
         if touching_gripper:
             return Status()
         # contacts, not heights: the egg's body height depends on how the offset ellipsoid has rolled
-        if np.linalg.norm(env.contact_force(self.egg_geoms, self.dish_geoms)) > 1e-6:
+        if np.linalg.norm(env.contact_force(self.item_geoms, self.dish_geoms)) > 1e-6:
             return Status(success=True, done=True)
-        on_table = np.linalg.norm(env.contact_force(self.egg_geoms, {self.table_geom})) > 1e-6
+        on_table = np.linalg.norm(env.contact_force(self.item_geoms, {self.table_geom})) > 1e-6
         if on_table and np.linalg.norm(pos[:2] - np.array([START_X, EGG_Y])) > 0.04:  # landed off the dish
             return Status(failure="dropped", done=True)
         return Status()
@@ -346,70 +391,96 @@ class FragileGrasp(Task):
     def phases_now(self, env):
         pos, _ = self.object_pose(env)
         rel = env.eef_pos - pos
-        closed = self._pads_touch(env, self.egg_geoms)
-        rest_z = TABLE_TOP_Z + self.NOMINAL  # the body rests at one height whatever w
+        closed = self._pads_touch(env, self.item_geoms)
+        rest_z = TABLE_TOP_Z + self.REST_HEIGHT  # the body rests at one height whatever w
         return {"reached": bool(np.linalg.norm(rel[:2]) < 0.01 and abs(rel[2]) < 0.015), "closed": closed,
                 "lifted": bool(closed and pos[2] > rest_z + self.LIFTED)}
 
 
 # ----------------------------------------------------------------------------------------------
 class SoftGrasp(FragileGrasp):
-    """FragileGrasp where the finger kinematics do not reveal contact and the egg survives a chunk.
+    """FragileGrasp with a soft cup, where the finger kinematics do not reveal contact and the cup
+    survives a chunk.
 
     On FragileGrasp the 1000 N/m finger servo against a rigid egg stalls the fingers at contact
     (``observation.state`` shows it as plainly as tactile does) and the servo's lag alone presses
     ~4 N into the egg, so the egg breaks 1-2 steps after the pads touch.  Here, as with a real
     stiff, geared gripper closing on a soft object:
 
-    - the egg's contact is compliant (``CONTACT_SOLREF``: ~1 kN/m), so the fingers keep closing
-      at ~95 % of their free speed while the force builds;
-    - the finger drive is stiff and damped (``FINGER_KP`` 20x, ``FINGER_DAMPING`` 20x the stock
+    - the object is an upright cylinder (a paper cup) of one height whose radius w is hidden: it
+      stands on its flat base, so every cup rests in the same pose and nothing above the table
+      differs but the width.  (Round 5's egg lay on its side with its height following its width;
+      the palm struck the top of every large egg during the descent and the egg's pose told it.)
+    - the cup's wall is compliant where the pads squeeze it (``CONTACT_SOLREF`` on the pads'
+      contacts: ~1 kN/m of force per mm closed), so the fingers keep closing while the force builds;
+    - the finger drive is stiff and damped (``FINGER_KP``, ``FINGER_DAMPING`` 100x the stock
       Panda's: the same 0.1 s time constant; ``FINGER_FORCE`` so it never saturates), so the
-      finger moves smoothly and its position lag (F / kp) says next to nothing about the force;
+      finger moves smoothly, its speed drops by ~1-2 % at the touch, and its position lag (F / kp)
+      says next to nothing about the force;
     - the finger target moves 0.5 mm a step (``grip_speed``), so the force grows ~0.5 N a step
-      and crossing BREAK_N takes 14-15 steps after the pads first read 1 N: more than a chunk;
-    - the fingers start pre-shaped at PRESHAPE_Q (just wider than the largest egg), so the slow
+      and crossing BREAK_N takes more than a chunk after the pads first read 1 N;
+    - the fingers start pre-shaped at PRESHAPE_Q (just wider than the largest cup), so the slow
       close still fits the episode; the size classes sit 10 mm apart, so a blind squeeze sized
-      for a small egg still cracks a large one through the compliance.
+      for a small cup still crushes a large one through the compliance.
 
-    Hidden, success and failures as in FragileGrasp (the egg's half-width; broken / dropped, and
-    dropped also when the gripper rises from an egg it never held)."""
+    Hidden, success and failures as in FragileGrasp (the half-width; broken / dropped, and
+    dropped also when the gripper rises from a cup it never held)."""
 
     name = "SoftGrasp"
-    instruction = "pick up the soft egg gently and place it on the dish"
+    instruction = "pick up the soft cup gently and place it on the dish"
     horizon = 130
     grip_speed = GRIP_SPEED / 4  # 0.5 mm of finger target per control step
-    FINGER_KP = 20000.0  # N/m per finger (stock Panda 1000)
-    FINGER_DAMPING = 2000.0  # N s/m per finger joint (stock 100): the stock 0.1 s time constant kp / c
-    FINGER_FORCE = 100.0  # N, the actuators' force limit (stock 20; the Franka Hand holds 70 N continuous)
-    CONTACT_SOLREF = (0.117, 0.3)  # MuJoCo (timeconst, dampratio) of the egg's contacts: compliant
-    PRESHAPE_Q = 0.033  # m per finger at reset (the largest egg touches at 0.0305)
-    # 10 mm between the classes' middles (FragileGrasp: 8): squeezing a large egg to a small one's
-    # grip must crack it through the compliance too
+    # a non-backdrivable geared drive: a position servo 100x the stock Panda's (1000 N/m), so the
+    # cup's ~1-3 kN/m wall slows the closing finger by ~1-3 % (20x: 15 %, a touch signal in the state)
+    FINGER_KP = 100000.0  # N/m per finger
+    FINGER_DAMPING = 10000.0  # N s/m per finger joint (stock 100): the stock 0.1 s time constant kp / c
+    FINGER_FORCE = 300.0  # N, the actuators' force limit: never reached (the damping takes ~100 N at full speed)
+    CONTACT_SOLREF = (0.117, 0.3)  # MuJoCo (timeconst, dampratio) of the pad-cup contacts: compliant
+    PRESHAPE_Q = 0.033  # m per finger at reset (the largest cup touches at 0.0305)
+    # 10 mm between the classes' middles (FragileGrasp: 8): squeezing a large cup to a small one's
+    # grip must crush it through the compliance too
     SIZES = ((0.018, 0.020), (0.028, 0.030))
+    HALF_HEIGHT = 0.02  # every cup's; its top (40 mm) stays ~10 mm under the palm at the grasp height
+    REST_HEIGHT = HALF_HEIGHT
+    DENSITY = 620.0  # kg/m^3: ~0.07 kg at the compiled (largest) size, the egg's mass; the same for every w
+
+    def _make_item(self):
+        return MujocoXMLObject(str(_cup_xml(self.SIZES[1][1], self.HALF_HEIGHT, self.NOMINAL, self.DENSITY)), name="cup",
+                               joints=[dict(type="free", damping="0.0005")], obj_type="all", duplicate_collision_geoms=False)
+
+    def set_half_width(self, env, w: float) -> None:
+        """The wall's radius: w (m); its height, the foot and the drawn cylinder stay."""
+        self._resize_geom(env, self.collision_geom, [w, env.sim.model.geom_size[self.collision_geom][1]])
 
     def setup_references(self, env):
         super().setup_references(env)
         m = env.sim.model
+        self.collision_geom = m.geom_name2id(f"{self.item.naming_prefix}wall")  # the one resized
         for name in env.robot.gripper["right"].actuators:
             a = m.actuator_name2id(name)
             m.actuator_gainprm[a][0] = self.FINGER_KP  # position servo: force = kp (ctrl - q)
             m.actuator_biasprm[a][1] = -self.FINGER_KP
             m.dof_damping[m.jnt_dofadr[m.actuator_trnid[a][0]]] = self.FINGER_DAMPING
             m.actuator_forcerange[a] = (-self.FINGER_FORCE, self.FINGER_FORCE)
-        m.geom_solref[self.collision_geom] = self.CONTACT_SOLREF
-        m.geom_solmix[self.collision_geom] = 1e3  # the egg's solref wins over the pad's in the mix
+        # the compliance is the cup wall's, where the pads squeeze it: on the pads' contacts only (their
+        # solref wins the mix).  On the cup's own geom it would also soften the table under its rim,
+        # where MuJoCo scales the softness by the contact's effective mass: a wide cup sank 15 mm
+        # deeper than a narrow one
+        for i in (1, 2):
+            pad = m.geom_name2id(f"gripper0_right_finger{i}_pad_collision")
+            m.geom_solref[pad] = self.CONTACT_SOLREF
+            m.geom_solmix[pad] = 1e3
 
     def status(self, env) -> Status:
-        """FragileGrasp's, and "dropped" when the gripper rose from the egg without it: the stiff
-        fingers never brush an egg they close short of, so it stays where it lay."""
+        """FragileGrasp's, and "dropped" when the gripper rose from the cup without it: the stiff
+        fingers never brush a cup they close short of, so it stays where it stood."""
         status = super().status(env)
         if status.done or not self.progress.get("reached"):
             return status
         pos, _ = self.object_pose(env)
-        rest_z = TABLE_TOP_Z + self.NOMINAL  # the body rests at one height whatever w
+        rest_z = TABLE_TOP_Z + self.REST_HEIGHT  # the body rests at one height whatever w
         left_behind = pos[2] < rest_z + 0.01 and env.eef_pos[2] > rest_z + 0.05
-        if left_behind and np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.egg_geoms)) <= 1e-6:
+        if left_behind and np.linalg.norm(env.contact_force(self._gripper_geoms(env), self.item_geoms)) <= 1e-6:
             return Status(failure="dropped", done=True)
         return status
 

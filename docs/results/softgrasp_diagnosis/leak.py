@@ -30,7 +30,7 @@ runs = {}
 for size in (0, 1):
     obs, _ = env.reset(seed=seed)
     w = float(np.mean(t.SIZES[size]))
-    t._resize_geom(env.sim_env, t.collision_geom, [w * t.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - t.NOMINAL])
+    t.set_half_width(env.sim_env, w)
     env.sim_env.sim.forward()
     if size == 0:
         ex = make_expert(env)
@@ -46,12 +46,12 @@ for size in (0, 1):
             actions.append(a)
             obs, *_ = env.step(a)
         env.reset(seed=seed)
-        t._resize_geom(env.sim_env, t.collision_geom, [w * t.LENGTH_RATIO, w, w], pos=[0.0, 0.0, w - t.NOMINAL])
+        t.set_half_width(env.sim_env, w)
         env.sim_env.sim.forward()
     frames = []
     for a in actions:
         obs, *_ = env.step(a)
-        f = env.task._pad_normal(env.sim_env, env.task.egg_geoms)
+        f = env.task._pad_normal(env.sim_env, env.task.item_geoms)
         frames.append((obs, f))
     runs[size] = frames
 print(f"{task} drive {drive}: close starts at step {n0}; F = pad force small / large egg")

@@ -19,7 +19,7 @@ for seed in [int(s) for s in sys.argv[4:]]:
         obs, _, term, trunc, info = env.step(a)
         s = obs["observation.state"]
         tac = np.linalg.norm(obs["observation.tactile"].reshape(2, 5, 3).sum(1), axis=1).max()
-        f = env.task._pad_normal(env.sim_env, env.task.egg_geoms)
+        f = env.task._pad_normal(env.sim_env, env.task.item_geoms)
         if ex.i == 2 or (ex.i == 3 and t % 3 == 0) or t % 10 == 0:
             print(
                 f"t{t:3d} wp{ex.i} cmd{a[6]:+.0f} u{env.sim_env.sim.data.ctrl[a1]:.4f} q{env.sim_env.gripper_qpos()[0]:.4f} "
