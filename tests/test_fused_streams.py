@@ -141,11 +141,16 @@ def test_inference_cache_follows_parameter_updates(expert_name):
     assert (after - before).abs().max() > 1e-6
 
 
+# two layers instead of the small size's four: dynamo traces every layer, and what is compiled per
+# layer is the same
+SHALLOW = {"gr00t_n15": {"num_layers": 2}, "pi0": {"prefix": {"depth": 2}, "expert": {"depth": 2}}}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("expert", ["gr00t_n15", "pi0"])
 def test_torch_compile_runs_both_paths(expert):
     torch._dynamo.reset()
-    model = build(expert, ("tactile", "torque")).eval()
+    model = build(expert, ("tactile", "torque"), expert_overrides=SHALLOW[expert]).eval()
     batch = example_batch(model, 1, generator=torch.Generator().manual_seed(0))
     x = torch.randn(1, model.config.horizon, model.expert.config.action_dim, generator=torch.Generator().manual_seed(1))
     tau = torch.full((1,), 0.5)

@@ -26,10 +26,10 @@ from moss_core.experts.gr00t_n15.blocks import DiTCrossBlock
 STREAMS = ("tactile", "torque")
 
 
-def build(n_streams: int, fused: bool = False, expert: str = "gr00t_n15", seed: int = 0):
+def build(n_streams: int, fused: bool = False, expert: str = "gr00t_n15", seed: int = 0, **kw):
     torch.manual_seed(seed)
     return build_policy("robosuite_panda", list(STREAMS[:n_streams]), expert=expert, size="small",
-                        backbone_kwargs={"env_dim": 6}, fused_streams=fused).eval()
+                        backbone_kwargs={"env_dim": 6}, fused_streams=fused, **kw).eval()
 
 
 def batch_for(model, seed: int = 0, batch_size: int = 2):
@@ -194,7 +194,8 @@ def test_flops_saved_are_the_kv_projections_of_the_later_steps(fused):
 @pytest.mark.parametrize("fused", [False, True], ids=["loop", "fused"])
 def test_compiled_velocity_with_the_cache_equals_eager(fused):
     torch._dynamo.reset()
-    model, twin = build(2, fused), build(2, fused)  # same seed: the same weights
+    # same seed: the same weights; two layers, since dynamo traces every layer alike
+    model, twin = (build(2, fused, expert_overrides={"num_layers": 2}) for _ in range(2))
     first, second = batch_for(model, batch_size=1), batch_for(model, seed=10, batch_size=1)
     # compiled first, on a model that never ran: what the cache keys on is created inside the graph
     # fullgraph: a cache lookup that torch.compile cannot trace fails here, not silently in eager

@@ -135,7 +135,7 @@ def _seed_with(env, large: bool) -> int:
 
 def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
     """The expert's approach, then CLOSE every step until the object breaks: per step the sampled
-    finger speeds, whether tactile feels the touch, the raw tactile, and the pad force."""
+    finger speeds (exact), whether tactile feels the touch, the raw tactile, and the pad force."""
     obs, _ = env.reset(seed=seed)
     expert = make_expert(env)
     expert.reset()
@@ -146,7 +146,8 @@ def squeeze_until_broken(env, seed: int, steps: int = 60) -> list[dict]:
         action = expert.act(obs)
         action[6] = 1.0
         obs, *_ = env.step(action)
-        frames.append({"speed": np.abs(obs["observation.state"][7:9]), "touch": CONTACT_SIGNALS["tactile"]()(obs),
+        frames.append({"speed": np.abs(env._state()[7:9]),  # the simulator's, without SoftGrasp's measurement noise
+                       "touch": CONTACT_SIGNALS["tactile"]()(obs),
                        "raw": env.raw_readings["tactile"].copy(), "force": env.task._pad_normal(env.sim_env, env.task.item_geoms),
                        "broken": env.task.broken})
         if env.task.broken:
@@ -271,5 +272,35 @@ def test_soft_grasp_separates_expert_blind_and_the_probes():
                 assert blind["failure"] in env.task.decision_failures
             assert run_expert(env, seed, reactive="proprio")["failure"] == "broken", seed
             assert run_expert(env, seed, reactive="tactile", decide_every=CHUNK)["success"], seed
+    finally:
+        env.close()
+
+
+@pytest.mark.slow  # robosuite envs
+def test_soft_grasp_observes_with_measurement_noise_the_other_tasks_exactly():
+    """SoftGrasp adds its STATE_NOISE / OBJECT_NOISE to what the policy sees (the same noise for the
+    same seed, a unit quaternion, eef minus object consistent with the noisy object); the other
+    tasks observe the simulator's state exactly."""
+    env = MossSimEnv("SoftGrasp")
+    try:
+        first = env.reset(seed=0)[0]
+        again = env.reset(seed=0)[0]
+        exact_state, exact_env = env._state(), env.task.environment_state(env.sim_env)
+        other = env.reset(seed=1)[0]
+    finally:
+        env.close()
+    for key in ("observation.state", "observation.environment_state"):
+        np.testing.assert_array_equal(first[key], again[key])
+    s, e = first["observation.state"], first["observation.environment_state"]
+    assert 0 < np.abs(s[6:9] - exact_state[6:9]).max() < 5 * 5e-4 and np.array_equal(s[:6], exact_state[:6])
+    assert 0 < np.abs(e[:3] - exact_env[:3]).max() < 5 * 5e-4
+    assert abs(np.linalg.norm(e[3:7]) - 1.0) < 1e-6
+    np.testing.assert_allclose(e[:3] + e[7:10], exact_env[:3] + exact_env[7:10], atol=1e-6)  # the eef itself is exact
+    assert not np.array_equal(other["observation.state"][6:9], s[6:9])
+    env = MossSimEnv("SortByWeight")
+    try:
+        obs = env.reset(seed=0)[0]
+        np.testing.assert_array_equal(obs["observation.state"], env._state())
+        np.testing.assert_array_equal(obs["observation.environment_state"], env.task.environment_state(env.sim_env))
     finally:
         env.close()

@@ -36,16 +36,21 @@ def test_expert_succeeds_and_info_is_complete(env):
 
 def test_hidden_value_is_not_in_environment_state(env):
     """Two episodes from one seed that differ only in the hidden value look the same at reset."""
-    obs_a, info_a = env.reset(seed=3)
+    def exact():  # the simulator's values, without a task's measurement noise (SoftGrasp)
+        return env._state(), env.task.environment_state(env.sim_env)
+
+    info_a = env.reset(seed=3)[1]
+    state_a, env_a = exact()
     name = env.task.hidden_names[0]
     for other in range(4, 40):  # a seed whose hidden value differs
-        obs_b, info_b = env.reset(seed=other)
+        info_b = env.reset(seed=other)[1]
         if info_b["hidden"][name] != info_a["hidden"][name]:
             break
+    state_b, env_b = exact()
     # the robot starts identically; the object's height and orientation must not depend on the hidden
     # value (the egg's offset collision ellipsoid, the board's drawn pose); only xy is randomised
-    assert np.abs(obs_a["observation.state"] - obs_b["observation.state"]).max() < 1e-3
-    assert np.abs(obs_a["observation.environment_state"][2:7] - obs_b["observation.environment_state"][2:7]).max() < 2e-3
+    assert np.abs(state_a - state_b).max() < 1e-3
+    assert np.abs(env_a[2:7] - env_b[2:7]).max() < 2e-3
 
 
 def test_state_tells_releasing_from_holding():

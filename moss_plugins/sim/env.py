@@ -110,6 +110,7 @@ class MossSimEnv(gym.Env):
         self.fps = self.sim_env.control_freq
         self.horizon = self.task.horizon
         self._t = 0
+        self._noise_rng = np.random.default_rng()  # re-drawn from the seed at every reset (Task.STATE_NOISE)
         self._grip = 0.0  # last executed gripper command (-1, 0, +1); 0 before the first step
         self._last_image = None
 
@@ -132,10 +133,10 @@ class MossSimEnv(gym.Env):
         return np.concatenate([env.eef_pos, rel, [q[0] - q[1]], env.gripper_qvel(), [self._grip]]).astype(np.float32)
 
     def _observe(self, rs_obs: dict | None) -> dict:
-        obs = {
-            "observation.state": self._state(),
-            "observation.environment_state": self.task.environment_state(self.sim_env),
-        }
+        state, env_state = self._state(), self.task.environment_state(self.sim_env)
+        if self.task.measures_with_noise:
+            state, env_state = self.task.add_measurement_noise(state, env_state, self._noise_rng)
+        obs = {"observation.state": state, "observation.environment_state": env_state}
         for name, adapter in self.sensors.items():
             spec = self.specs[name]
             raw = check_reading(name, call_adapter(name, adapter.read), adapter.dim)
@@ -156,6 +157,8 @@ class MossSimEnv(gym.Env):
         super().reset(seed=seed)
         self.task.rng = self.np_random
         rs_obs = self.sim_env.reset()
+        if self.task.measures_with_noise:  # its own stream, drawn after the scene's: the scene stays the seed's
+            self._noise_rng = np.random.default_rng(self.np_random.integers(2**63))
         for name, adapter in self.sensors.items():
             call_adapter(name, adapter.reset)  # also drops what the reset's settling substeps accumulated
         self._t = 0

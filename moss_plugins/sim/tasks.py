@@ -66,6 +66,13 @@ class Task:
     demo_action_noise: float = 0.0
     # finger command moved per control step (FinePandaGripper.step_fraction; x 0.02 m of target)
     grip_speed: float = GRIP_SPEED
+    # Measurement noise (std) on what the policy observes, None = exact.  STATE_NOISE [10] per
+    # observation.state channel; OBJECT_NOISE (position m, quaternion) on the object pose of
+    # environment_state (eef minus object follows the noisy position).  The simulator's state is
+    # exact, so without noise a learned policy can read contact from 1e-4 deviations no encoder or
+    # pose tracker would show (SoftGrasp, round 6).
+    STATE_NOISE: tuple[float, ...] | None = None
+    OBJECT_NOISE: tuple[float, float] | None = None
 
     def __init__(self) -> None:
         self.rng = np.random.default_rng(0)
@@ -121,6 +128,25 @@ class Task:
     def environment_state(self, env) -> np.ndarray:
         pos, quat = self.object_pose(env)
         return np.concatenate([pos, quat, env.eef_pos - pos]).astype(np.float32)
+
+    @property
+    def measures_with_noise(self) -> bool:
+        return self.STATE_NOISE is not None or self.OBJECT_NOISE is not None
+
+    def add_measurement_noise(self, state: np.ndarray, env_state: np.ndarray, rng: np.random.Generator):
+        """Noisy copies of observation.state [10] and environment_state [pos 3, quat xyzw 4, eef - pos 3]
+        (STATE_NOISE, OBJECT_NOISE); the quaternion stays a unit one."""
+        state, env_state = state.copy(), env_state.copy()
+        if self.STATE_NOISE is not None:
+            state += rng.normal(0.0, self.STATE_NOISE).astype(np.float32)
+        if self.OBJECT_NOISE is not None:
+            pos_std, quat_std = self.OBJECT_NOISE
+            dp = rng.normal(0.0, pos_std, 3).astype(np.float32)
+            q = env_state[3:7] + rng.normal(0.0, quat_std, 4).astype(np.float32)
+            env_state[0:3] += dp
+            env_state[3:7] = q / np.linalg.norm(q)
+            env_state[7:10] -= dp
+        return state, env_state
 
     def _set_free_pose(self, env, joint: str, pos, quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> None:
         env.sim.data.set_joint_qpos(joint, np.concatenate([np.asarray(pos, float), np.asarray(quat_wxyz, float)]))
@@ -443,6 +469,13 @@ class SoftGrasp(FragileGrasp):
     HALF_HEIGHT = 0.02  # every cup's; its top (40 mm) stays ~10 mm under the palm at the grasp height
     REST_HEIGHT = HALF_HEIGHT
     DENSITY = 620.0  # kg/m^3: ~0.07 kg at the compiled (largest) size, the egg's mass; the same for every w
+    # What a real gripper and pose tracker would report.  The contact's own traces in the exact state
+    # (round 6, measured on demonstrations): the closing fingers' sampled speed jitters by ~1e-4 m/s
+    # (2 %) against a free close that repeats to 1e-6; the cup tilts by ~5e-4 in quaternion and moves
+    # ~3e-5 m.  Noise: the opening 0.1 mm (a finger encoder's resolution), the finger speeds
+    # 5e-4 m/s, the cup 0.5 mm and 5e-3 in quaternion (~0.6 deg); the arm's pose stays exact.
+    STATE_NOISE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-4, 5e-4, 5e-4, 0.0)
+    OBJECT_NOISE = (5e-4, 5e-3)
 
     def _make_item(self):
         return MujocoXMLObject(str(_cup_xml(self.SIZES[1][1], self.HALF_HEIGHT, self.NOMINAL, self.DENSITY)), name="cup",
