@@ -46,6 +46,7 @@ def test_core_imports_optional_packages_only_through_require():
     assert not bad, bad
 
 
+@pytest.mark.slow  # a python process
 def test_the_moss_command_loads_no_simulator():
     """Registering collect/eval/experiment must not import robosuite (slow, noisy, absent in core installs);
     gymnasium's id registry is the one cheap import the sim package makes."""

@@ -67,6 +67,7 @@ class KillerPolicy:
         return os.environ.get("MOSS_TEST_KILL") == "1"
 
 
+@pytest.mark.slow  # a process pool and robosuite episodes
 def test_dead_worker_stops_the_evaluation_with_one_error(monkeypatch):
     monkeypatch.setenv("MOSS_TEST_KILL", "1")
     t0 = time.monotonic()
@@ -88,6 +89,7 @@ class Faulty:
         raise RuntimeError("bus timeout")
 
 
+@pytest.mark.slow  # moss eval on robosuite episodes
 def test_raising_adapter_is_one_cli_line_naming_the_plugin(tmp_path):
     sys.modules[__name__].Faulty = Faulty
     REGISTRY.register("modalities", "faulty", ModalitySpec(name="faulty", dim=2, sensors={"robosuite": f"{__name__}:Faulty"}),

@@ -89,7 +89,8 @@ def _message(spec, **kwargs) -> str:
     return str(caught.value)
 
 
-@pytest.mark.parametrize("name", ["tactile", *(pytest.param(n, marks=pytest.mark.slow) for n in ("torque", "wrench"))])
+@pytest.mark.slow  # robosuite episodes of the kit's check
+@pytest.mark.parametrize("name", ["tactile", "torque", "wrench"])
 def test_builtin_adapters_pass(name):
     check_sensor_adapter(REGISTRY.get("modalities", name), task="SortByWeight", seed=0)
 

@@ -59,6 +59,7 @@ def test_every_builtin_modality_has_declared_dim(sort_env):
         assert sort_env.observation_space[spec.key].contains(obs[spec.key])
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_tactile_zero_in_free_space_and_rises_on_grasp(sort_env):
     frames = _run_until(sort_env, seed=0, phase=3)  # approach, descend, close, lift and hold
     free = frames[3]["observation.tactile"]
@@ -71,6 +72,7 @@ def test_tactile_zero_in_free_space_and_rises_on_grasp(sort_env):
     assert np.sign(held[0, :, axis].sum()) == -np.sign(held[1, :, axis].sum())
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_torque_and_wrench_tell_mass_while_state_does_not(sort_env):
     light = _run_until(sort_env, seed=0, phase=3, heavy=False)[-1]
     heavy = _run_until(sort_env, seed=0, phase=3, heavy=True)[-1]
@@ -83,6 +85,7 @@ def test_torque_and_wrench_tell_mass_while_state_does_not(sort_env):
     assert np.abs(light["observation.environment_state"][:3] - heavy["observation.environment_state"][:3]).max() < 1.5e-3
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_wrench_sees_the_board():
     env = MossSimEnv("BoardWipe")
     try:

@@ -257,13 +257,14 @@ def test_fragile_grasp_width_stays_out_of_state_through_the_approach():
         assert np.abs(b["observation.tactile"]).max() == 0.0  # the pads have not touched either egg
 
 
-@pytest.mark.slow  # robosuite episodes: 6 seeds x 4 policies
+@pytest.mark.slow  # robosuite episodes: 4 seeds x 4 policies
 def test_soft_grasp_separates_expert_blind_and_the_probes():
     """Privileged expert succeeds; the blind twin fails exactly when it guesses the size class wrong;
-    the proprioceptive probe crushes every cup; the tactile probe deciding once per chunk succeeds."""
+    the proprioceptive probe crushes every cup; the tactile probe deciding once per chunk succeeds.
+    Seeds: large / blind right, small / right, large / wrong, small / wrong."""
     env = MossSimEnv("SoftGrasp")
     try:
-        for seed in range(6):
+        for seed in (0, 1, 2, 23):
             assert run_expert(env, seed)["success"], seed
             blind = run_expert(env, seed, blind=True)
             guessed_large = bool(np.random.default_rng([seed, 7919]).integers(2))  # the blind twin's own stream

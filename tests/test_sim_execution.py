@@ -156,6 +156,7 @@ def test_progress_latches_phases_in_order_and_says_where_a_timeout_stalled(name)
         env.close()
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_gripper_commands_inside_the_dead_band_hold():
     """A learned policy's "hold" is never an exact 0: commands inside the dead band keep the
     fingers' target where it is, commands past it close or open."""

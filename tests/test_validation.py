@@ -53,6 +53,7 @@ def test_split_is_by_episode_and_does_not_follow_the_training_seed(data):
     assert len(off.train_rows) == n and not len(off.validation_rows)  # off: every frame trains, as before
 
 
+@pytest.mark.slow  # three training runs, one resumed
 def test_curve_every_k_steps_and_at_stage_ends_same_after_resume(data, tmp_path):
     args = TINY + ["validation_every=2", "stage1.steps=3", "stage2.steps=4"]
     run = train("sim_gr00t_small", data, tmp_path / "run", args)

@@ -260,6 +260,7 @@ def test_resize_with_pad_keeps_aspect_and_centres():
         pi0_pixels(torch.rand(2, 32, 32, 3))
 
 
+@pytest.mark.slow  # a python process
 def test_entry_point_imports_without_transformers():
     """`moss list backbones` in a core install: the entry point resolves with transformers absent,
     and building one names the extra."""
