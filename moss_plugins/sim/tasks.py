@@ -270,6 +270,24 @@ class SortByWeight(Task):
 
 
 # ----------------------------------------------------------------------------------------------
+def _object_xml(model: str, geoms: str, half_height: float, horizontal_radius: float, stem: str, assets: str = "") -> Path:
+    """An MJCF object file in the mesh cache: ``geoms`` in robosuite's body "object", with the bottom,
+    top and horizontal-radius sites robosuite's MujocoXMLObject reads."""
+    xml = f"""<mujoco model="{model}">
+  {assets}
+  <worldbody><body><body name="object">
+{geoms}
+  </body>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 -{half_height}" name="bottom_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="0 0 {half_height}" name="top_site"/>
+  <site rgba="0 0 0 0" size="0.002" pos="{horizontal_radius} {horizontal_radius} 0" name="horizontal_radius_site"/>
+  </body></worldbody>
+</mujoco>"""
+    path = CACHE / f"{stem}.xml"
+    atomic_write_text(path, xml)
+    return path
+
+
 def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -> Path:
     """MJCF of an egg: trimesh mesh as the visual, an ellipsoid collision geom resized per episode.
 
@@ -280,22 +298,12 @@ def _egg_xml(visual_radius: float, max_half_width: float, length_ratio: float) -
     hz = (mesh.bounds[1, 2] - mesh.bounds[0, 2]) / 2
     # z also covers the runtime offset (w - visual_radius) that keeps the egg's body at one height
     big = (max_half_width * length_ratio, max_half_width, 2 * max_half_width - visual_radius)
-    xml = f"""<mujoco model="egg">
-  <asset><mesh file="{stl}" name="egg_mesh"/></asset>
-  <worldbody><body><body name="object">
-    <geom type="ellipsoid" size="{big[0]} {big[1]} {big[2]}" density="400" friction="1.2 0.01 0.001"
+    geoms = f"""    <geom type="ellipsoid" size="{big[0]} {big[1]} {big[2]}" density="400" friction="1.2 0.01 0.001"
           solref="0.004 1" group="0" rgba="1 1 1 0"/>
     <geom type="mesh" mesh="egg_mesh" euler="0 1.5708 0" contype="0" conaffinity="0" group="1"
-          rgba="0.95 0.9 0.8 1"/>
-  </body>
-  <site rgba="0 0 0 0" size="0.002" pos="0 0 -{visual_radius}" name="bottom_site"/>
-  <site rgba="0 0 0 0" size="0.002" pos="0 0 {visual_radius}" name="top_site"/>
-  <site rgba="0 0 0 0" size="0.002" pos="{hz} {hz} 0" name="horizontal_radius_site"/>
-  </body></worldbody>
-</mujoco>"""
-    path = CACHE / f"egg_{visual_radius:.4f}_{max_half_width:.4f}.xml"
-    atomic_write_text(path, xml)
-    return path
+          rgba="0.95 0.9 0.8 1"/>"""
+    return _object_xml("egg", geoms, visual_radius, hz, f"egg_{visual_radius:.4f}_{max_half_width:.4f}",
+                       assets=f'<asset><mesh file="{stl}" name="egg_mesh"/></asset>')
 
 
 def _cup_xml(max_radius: float, half_height: float, visual_radius: float, density: float) -> Path:
@@ -307,23 +315,14 @@ def _cup_xml(max_radius: float, half_height: float, visual_radius: float, densit
     foot, foot_h, gap = 0.011, 0.001, 0.0005
     wall_h = half_height - foot_h - gap / 2
     wall_z = foot_h + gap / 2  # the wall's centre above the body's (its top stays at half_height)
-    xml = f"""<mujoco model="cup">
-  <worldbody><body><body name="object">
-    <geom name="wall" type="cylinder" size="{max_radius} {wall_h}" pos="0 0 {wall_z}" density="{density}"
+    geoms = f"""    <geom name="wall" type="cylinder" size="{max_radius} {wall_h}" pos="0 0 {wall_z}" density="{density}"
           friction="1.2 0.01 0.001" group="0" rgba="1 1 1 0"/>
     <geom name="foot" type="box" size="{foot} {foot} {foot_h}" pos="0 0 {foot_h - half_height}" density="{density}"
           friction="1.2 0.01 0.001" group="0" rgba="1 1 1 0"/>
     <geom name="drawn" type="cylinder" size="{visual_radius} {half_height}" contype="0" conaffinity="0" group="1"
-          mass="0" rgba="0.95 0.9 0.8 1"/>
-  </body>
-  <site rgba="0 0 0 0" size="0.002" pos="0 0 -{half_height}" name="bottom_site"/>
-  <site rgba="0 0 0 0" size="0.002" pos="0 0 {half_height}" name="top_site"/>
-  <site rgba="0 0 0 0" size="0.002" pos="{visual_radius} {visual_radius} 0" name="horizontal_radius_site"/>
-  </body></worldbody>
-</mujoco>"""
-    path = CACHE / f"cup_{max_radius:.4f}_{half_height:.4f}_{visual_radius:.4f}_{density:.0f}.xml"
-    atomic_write_text(path, xml)
-    return path
+          mass="0" rgba="0.95 0.9 0.8 1"/>"""
+    return _object_xml("cup", geoms, half_height, visual_radius,
+                       f"cup_{max_radius:.4f}_{half_height:.4f}_{visual_radius:.4f}_{density:.0f}")
 
 
 EGG_Y = -0.04
