@@ -268,12 +268,12 @@ class SoftGraspExpert(FragileExpert):
     """FragileExpert for SoftGrasp: the fingers start pre-shaped (kept while approaching) and
     close at a quarter of the speed; the squeeze goes into the compliant cup."""
 
-    SQUEEZE = 0.0027  # m past contact: ~3 N into the ~1.1 kN/m cup through the 20 kN/m servo
+    SQUEEZE = 0.0027  # m past contact: ~3 N held (2.8-3.1 N measured) through the 100 kN/m servo into the wall
     GRASP_BELOW_BODY = PAD_ABOVE_EEF  # the pads' centre at the cup's mid-height
     # set the cup down rather than drop it: released 12 mm up, a cup tilted in the grip fell onto the
     # opening pad's edge (13 N, "broken", on one seed in 20)
     RELEASE_ABOVE_REST = 0.003
-    CLOSE_WAIT = 40  # 25-29 steps of close from the pre-shape to a small egg, then the squeeze
+    CLOSE_WAIT = 40  # 25-29 steps of close from the pre-shape to a small cup, then the squeeze
     APPROACH_GRIP = HOLD
 
 
