@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
         keep_failures: bool = typer.Option(False, "--keep-failures", help="also write failed expert episodes"),
         action_noise: Optional[float] = typer.Option(None, "--action-noise", help="std of the noise on the executed "
                                            "translation (action units); the stored action is the expert's correction; "
-                                           "default: the task's (0.1 SortByWeight, FragileGrasp; 0 BoardWipe, SoftGrasp)"),
+                                           "default: the task's (0.1 SortByWeight, FragileGrasp, SoftGrasp; 0 BoardWipe)"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""

@@ -49,7 +49,7 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
 
     ``action_noise`` > 0: noise-injected demonstrations (demonstrators.run_expert): the executed
     translation is perturbed, the stored action is the expert's corrective one; None: the task's
-    ``demo_action_noise`` (0.1 on SortByWeight and FragileGrasp, 0 on BoardWipe and SoftGrasp)."""
+    ``demo_action_noise`` (0.1 on SortByWeight, FragileGrasp and SoftGrasp, 0 on BoardWipe)."""
     from moss_core.data.lerobot import LeRobotWriter
 
     from moss_plugins.sim.demonstrators import run_expert

@@ -82,6 +82,7 @@ class Waypoint:
     tol: float = 0.006  # reached when |eef - pos| < tol
     wait: int = 0  # extra steps to stay once reached
     speed: float = 0.03  # max m per control step
+    quiet: bool = False  # no DART noise on the demonstrations while this waypoint runs (run_expert)
 
 
 class WaypointExpert:
@@ -95,6 +96,8 @@ class WaypointExpert:
         self.waited = 0
         self.t = 0  # control steps acted so far
         self.obs: dict | None = None  # the observation act() was last given
+        self.acting: Waypoint | None = None  # the waypoint act() last steered to
+        self.last_grip = 0.0  # the gripper command act() last returned
 
     def reset(self) -> None:
         self.plan = self.make_plan()
@@ -106,6 +109,10 @@ class WaypointExpert:
     def grip_command(self, wp: Waypoint) -> float:
         return wp.grip
 
+    def done_waiting(self, wp: Waypoint) -> bool:
+        """Whether the reached waypoint ``wp`` is over (after its ``wait`` steps)."""
+        return self.waited >= wp.wait
+
     def act(self, obs: dict | None = None) -> np.ndarray:
         self.obs = obs
         sim = self.env.sim_env
@@ -116,16 +123,17 @@ class WaypointExpert:
         err = wp.pos - sim.eef_pos
         dist = np.linalg.norm(err)
         if self.i < len(self.plan) and dist < wp.tol:
-            if self.waited >= wp.wait:
+            if self.done_waiting(wp):
                 self.i, self.waited = self.i + 1, 0
             else:
                 self.waited += 1
+        self.acting = wp
         step = np.r_[_limit(err[:2], wp.speed), _limit(err[2:], wp.speed)]  # z separately: a sweep keeps its press
         rot = quat2axisangle(mat2quat(HOME_MAT @ sim.eef_mat.T))  # rotation taking current to home (world)
         action = np.zeros(7)
         action[:3] = np.clip(step / OSC_MAX_DELTA[0], -1, 1)
         action[3:6] = np.clip(0.5 * rot / OSC_MAX_DELTA[3], -1, 1)
-        action[6] = self.grip_command(wp)
+        action[6] = self.last_grip = self.grip_command(wp)
         self.t += 1
         return action.astype(np.float32)
 
@@ -172,6 +180,8 @@ class FragileExpert(WaypointExpert):
     # eggs above and the large below it
     GRASP_BELOW_BODY = 0.004
     RELEASE_ABOVE_REST = 0.012  # m above where the body rests on the dish (its height is w-independent)
+    QUIET_AT_THE_OBJECT = False  # no DART noise while descending to the object and closing on it
+    LIFT_ON_HOLD = False  # end the grasp waypoint once the grip command is HOLD, not after CLOSE_WAIT
 
     def __init__(self, env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
                  decide_every: int = 1):
@@ -205,16 +215,24 @@ class FragileExpert(WaypointExpert):
         grasp_z = pos[2] - self.GRASP_BELOW_BODY
         up = grasp_z + 0.08
         dish = np.r_[task.DISH_XY, TABLE_TOP_Z + 0.008 + task.REST_HEIGHT + self.RELEASE_ABOVE_REST]
+        self.grasp = Waypoint(np.r_[pos[:2], grasp_z], CLOSE, tol=0.01, wait=self.CLOSE_WAIT, quiet=self.QUIET_AT_THE_OBJECT)
         return [
             Waypoint(np.r_[pos[:2], grasp_z + 0.04], self.APPROACH_GRIP, tol=0.01),
-            Waypoint(np.r_[pos[:2], grasp_z], self.APPROACH_GRIP, tol=0.004, speed=0.015),
-            Waypoint(np.r_[pos[:2], grasp_z], CLOSE, tol=0.01, wait=self.CLOSE_WAIT),
+            Waypoint(np.r_[pos[:2], grasp_z], self.APPROACH_GRIP, tol=0.004, speed=0.015, quiet=self.QUIET_AT_THE_OBJECT),
+            self.grasp,
             Waypoint(np.r_[pos[:2], up], CLOSE, tol=0.01, wait=3, speed=0.015),
             Waypoint(np.r_[dish[:2], up], CLOSE, tol=0.01),
             Waypoint(dish, CLOSE, tol=0.005, speed=0.012),
             Waypoint(dish, OPEN, tol=0.02, wait=8),
             Waypoint(np.r_[dish[:2], up], OPEN, tol=0.01),
         ]
+
+    def done_waiting(self, wp: Waypoint) -> bool:
+        """LIFT_ON_HOLD: the grasp is over once the grip has been HOLD for a step, which the next
+        observation shows (observation.state's last command), so a policy can read when to lift."""
+        if self.LIFT_ON_HOLD and wp is self.grasp and self.acting is wp and self.last_grip == HOLD:
+            return True
+        return super().done_waiting(wp)
 
     def grip_command(self, wp):
         if wp.grip != CLOSE:
@@ -273,6 +291,13 @@ class SoftGraspExpert(FragileExpert):
     # set the cup down rather than drop it: released 12 mm up, a cup tilted in the grip fell onto the
     # opening pad's edge (13 N, "broken", on one seed in 20)
     RELEASE_ABOVE_REST = 0.003
+    # DART noise jiggled the pre-shaped pads, 2.5 mm clear of a large cup, into its wall (up to 4 deg of
+    # tilt: the touch shown in the cup's pose); without any, learned policies stopped executing
+    # (round 6): the noise stays everywhere but at the cup
+    QUIET_AT_THE_OBJECT = True
+    # the expert's 40-step hold looked the same on every step, so when to lift was not in what a
+    # policy observes; it lifts once its HOLD shows in the state
+    LIFT_ON_HOLD = True
     CLOSE_WAIT = 40  # 25-29 steps of close from the pre-shape to a small cup, then the squeeze
     APPROACH_GRIP = HOLD
 
@@ -308,7 +333,7 @@ def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, a
 
     ``action_noise`` > 0 executes a perturbed action (``perturb``) while ``on_frame`` still gets
     the expert's own action for the state the perturbation led to: the corrective label that
-    teaches an imitator to recover from its own drift."""
+    teaches an imitator to recover from its own drift; not while a ``quiet`` waypoint runs."""
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0 (std in action units), got {action_noise}")
     obs, info = env.reset(seed=seed)
@@ -319,7 +344,8 @@ def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, a
         action = expert.act(obs)
         if on_frame is not None:
             on_frame(obs, action)
-        executed = perturb(action, noise_rng, action_noise) if action_noise > 0 else action
+        quiet = expert.acting is not None and expert.acting.quiet  # a waypoint that takes no noise
+        executed = perturb(action, noise_rng, action_noise) if action_noise > 0 and not quiet else action
         obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             break

@@ -475,10 +475,6 @@ class SoftGrasp(FragileGrasp):
     # 5e-4 m/s, the cup 0.5 mm and 5e-3 in quaternion (~0.6 deg); the arm's pose stays exact.
     STATE_NOISE = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-4, 5e-4, 5e-4, 0.0)
     OBJECT_NOISE = (5e-4, 5e-3)
-    # Clean demonstrations: DART noise (3 mm of commanded translation a step) jiggles the pre-shaped
-    # pads, 2.5 mm clear of a large cup, into its wall during the close, tilting it by up to 4 deg
-    # before the squeeze and 2 deg during it: a touch the demonstrations show through the cup's pose
-    demo_action_noise = 0.0
 
     def _make_item(self):
         return MujocoXMLObject(str(_cup_xml(self.SIZES[1][1], self.HALF_HEIGHT, self.NOMINAL, self.DENSITY)), name="cup",
