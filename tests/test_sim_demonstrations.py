@@ -23,3 +23,29 @@ def test_collect_defaults_to_each_tasks_demo_noise(tmp_path):
             states[name] = LeRobotDataset(tmp_path / f"{task}_{name}").arrays["observation.state"]
         same = states["default"].shape == states["clean"].shape and np.array_equal(states["default"], states["clean"])
         assert same == (TASKS[task].demo_action_noise == 0.0), task
+
+
+@pytest.mark.slow  # a robosuite episode
+def test_soft_grasp_demonstrations_are_quiet_at_the_cup_and_lift_once_hold_shows():
+    """SoftGrasp's noisy demonstration: no DART noise while the expert descends to the cup and
+    closes on it, noise before and after; the expert lifts the step its HOLD shows in the state."""
+    from moss_plugins.sim.demonstrators import HOLD, run_expert
+    from moss_plugins.sim.env import MossSimEnv
+
+    env = MossSimEnv("SoftGrasp")
+    frames, executed = [], []
+    step = env.step
+    env.step = lambda a: (executed.append(np.asarray(a, np.float32).copy()), step(a))[1]
+    try:
+        info = run_expert(env, seed=0, on_frame=lambda obs, a: frames.append((obs["observation.state"][9], a.copy())),
+                          action_noise=TASKS["SoftGrasp"].demo_action_noise)
+    finally:
+        env.close()
+    assert info["success"]
+    noisy = [not np.allclose(e[:3], a[:3]) for e, (_, a) in zip(executed, frames)]
+    quiet = [i for i, n in enumerate(noisy) if not n]
+    assert noisy[0] and quiet and noisy[quiet[-1] + 1]  # noise, then one quiet stretch, then noise again
+    assert quiet == list(range(quiet[0], quiet[-1] + 1)) and len(quiet) > 20  # the descent and the whole close
+    grips = [a[6] for _, a in frames]
+    hold = next(i for i in range(quiet[0], len(frames)) if grips[i] == HOLD and grips[i - 1] != HOLD)
+    assert frames[hold + 1][0] == HOLD and frames[hold + 1][1][2] > 0  # HOLD observed: the next action lifts
