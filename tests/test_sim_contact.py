@@ -204,7 +204,10 @@ def _replay(env, seed: int, large: bool, actions) -> list[tuple[dict, float]]:
     t.set_half_width(sim_env, float(np.mean(t.SIZES[int(large)])))
     sim_env.sim.forward()
     touch = []
-    hook = lambda: touch.append(float(np.linalg.norm(sim_env.contact_force(t._gripper_geoms(sim_env), t.item_geoms))))  # noqa: E731
+
+    def hook():
+        touch.append(float(np.linalg.norm(sim_env.contact_force(t._gripper_geoms(sim_env), t.item_geoms))))
+
     sim_env.substep_hooks.append(hook)
     try:
         frames = []

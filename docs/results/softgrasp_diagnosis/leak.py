@@ -1,6 +1,7 @@
-"""Which observation channels change when the pads touch the egg, without tactile?  One scene, the egg
-resized small vs large, identical actions (expert approach, then CLOSE); per step the max |difference|
-per channel group.  drive: 'v2' (tip) or 'v1' (1acc476: damping 500, force limit 20)."""
+"""Which observation channels change when the pads touch the object, without tactile?  One scene, the
+object resized small vs large, identical actions (expert approach, then CLOSE); per step the max
+|difference| per channel group.  drive: 'v2' (the task's own) or 'v1' (the task's servo gain with
+1acc476's damping 500 and force limit 20; on 1acc476 itself, the egg, that was round 5's first drive)."""
 
 import sys
 import numpy as np
