@@ -5,8 +5,11 @@ finished job."""
 import json
 import os
 import time
+from concurrent.futures.process import BrokenProcessPool
 
-from moss_plugins.sim.experiment.runner import PhaseTimings, _run_parallel
+import pytest
+
+from moss_plugins.sim.experiment.runner import JobPool, PhaseTimings
 
 def test_a_killed_piece_keeps_its_time_up_to_its_last_finished_job(tmp_path):
     path = tmp_path / "timings.json"
@@ -48,8 +51,20 @@ def test_pieces_add_up_and_a_stopped_piece_counts(tmp_path):
     assert json.loads(path.read_text()) == seconds
 
 
-def test_run_parallel_ticks_after_every_job():
+def test_the_job_pool_ticks_after_every_job():
     ticks = []
-    results = _run_parallel([(f"job{i}", os.getpid, ()) for i in range(3)], 2, "test", lambda: ticks.append(1))
+    with JobPool(2) as pool:
+        results = pool.run([(f"job{i}", os.getpid, ()) for i in range(3)], "test", lambda: ticks.append(1))
     assert len(results) == 3 and all(isinstance(v, int) for v in results.values())
     assert len(ticks) == 3
+
+
+@pytest.mark.slow  # worker processes, one of them killed
+def test_the_job_pool_keeps_its_workers_across_phases_and_replaces_a_broken_one():
+    with JobPool(1) as pool:
+        first = pool.run([("a", os.getpid, ())], "phase 1")["a"]
+        assert pool.run([("b", os.getpid, ())], "phase 2")["b"] == first  # no second start
+        died = pool.run([("die", os._exit, (3,))], "phase 3")["die"]  # a worker dies mid-phase
+        assert isinstance(died, BrokenProcessPool)
+        after = pool.run([("c", os.getpid, ())], "phase 4")["c"]
+        assert after != first and after != os.getpid()  # new workers, still not this process

@@ -4,6 +4,7 @@ sizes, random weights, a SentencePiece model trained here."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -13,7 +14,10 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-transformers = pytest.importorskip("transformers", reason="the [vlm] extra (transformers) is part of [test]")
+# transformers itself is imported by the fixture that builds its PaliGemma: collecting this file in
+# every pytest worker would otherwise import it (~1 s) in workers that never run these tests
+if importlib.util.find_spec("transformers") is None:
+    pytest.skip("the [vlm] extra (transformers) is part of [test]", allow_module_level=True)
 spm = pytest.importorskip("sentencepiece", reason="the [vlm] extra (sentencepiece) is part of [test]")
 
 from moss_core.io import CheckpointError
@@ -55,6 +59,8 @@ def tokenizer_model(tmp_path_factory):
 @pytest.fixture(scope="module")
 def paligemma(tokenizer_model):
     """transformers' PaliGemma at reduced size, every parameter random (norms included)."""
+    import transformers
+
     vocab = PromptTokenizer(tokenizer_model).vocab_size
     p = DIMS["prefix"]
     config = transformers.PaliGemmaConfig(

@@ -8,6 +8,7 @@ are parameters here: hence F811 off for this file)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -18,7 +19,8 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-pytest.importorskip("transformers", reason="the [vlm] extra (transformers) is part of [test]")
+if importlib.util.find_spec("transformers") is None:  # imported by the PaliGemma fixture, not at collection
+    pytest.skip("the [vlm] extra (transformers) is part of [test]", allow_module_level=True)
 pytest.importorskip("sentencepiece", reason="the [vlm] extra (sentencepiece) is part of [test]")
 
 from moss_core.builder import build_policy

@@ -9,7 +9,8 @@
 
 Every job writes its output atomically and is skipped when the output exists, so re-running
 the same command resumes: a half-finished training run continues from its last checkpoint.
-Jobs of one phase run in ``workers`` processes (one torch thread each).
+Jobs run in ``workers`` processes (one torch thread each), started once and kept across
+the phases (``JobPool``).
 
 Steps: with a ``[budget]`` table every training run holds out the same validation episodes,
 the budget phase chooses pretraining and stage 1 / stage 2 steps per expert from pilot runs'
@@ -302,9 +303,10 @@ def training_steps(exp: Experiment) -> dict[str, dict[str, int]]:
                 "stage2": int(doc["experts"][e]["stage2_steps"])} for e in experts}
 
 
-def run_budget(exp: Experiment, data: Path, tick: Callable[[], None] | None = None) -> dict[str, Any]:
+def run_budget(exp: Experiment, data: Path, pool: JobPool, tick: Callable[[], None] | None = None) -> dict[str, Any]:
     """Pilot pretraining per expert (at pretrain_max_steps), pilot fine-tunes from it (at the
-    stage maxima), the rule on their validation curves -> OUT/budget.json + plots/budget_<expert>.png."""
+    stage maxima), the rule on their validation curves -> OUT/budget.json + plots/budget_<expert>.png.
+    The pilots run on ``pool``, the experiment's workers."""
     from moss_core.recipe.validation import read_curve
     from moss_plugins.sim.experiment import budget as budget_
     from moss_plugins.sim.experiment.plots import plot_validation_curves
@@ -325,7 +327,7 @@ def run_budget(exp: Experiment, data: Path, tick: Callable[[], None] | None = No
                                            cfg, v, v.seeds[0], pre[v.expert] / "final", b["stage1_max_steps"],
                                            b["stage2_max_steps"]))) for v in exp.pilots]),
     ):
-        results = _run_parallel(jobs, exp.workers, what, tick)
+        results = pool.run(jobs, what, tick)
         failed += [f"{name} ({type(r).__name__}: {r})" for name, r in results.items() if isinstance(r, Exception)]
         if failed:
             raise ExperimentError(f"budget: pilot run(s) failed: {'; '.join(failed)}; {out / BUDGET_FILE} not written")
@@ -372,20 +374,45 @@ class PhaseTimings:
         atomic_write_json(self.path, self.seconds)
 
 
-def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: str,
-                  tick: Callable[[], None] | None = None) -> dict[str, Any]:
-    """Run ``(name, fn, args)`` jobs on ``workers`` processes; {name: result or the exception}.
-    ``tick`` is called after every finished job (PhaseTimings.tick)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+class JobPool:
+    """The experiment's worker processes (one torch thread each, ``_worker_init``), started once
+    and kept across phases: every phase would otherwise pay each worker's start again (importing
+    torch and robosuite, ~3 s of CPU) and robosuite's first model load (~2 s).  A pool that a
+    crashed worker broke is replaced before the next phase, so one phase's crash does not fail
+    the next; a stop (Ctrl-C) cancels the queued jobs (a re-run resumes)."""
 
-    results: dict[str, Any] = {}
-    if not jobs:
-        return results
-    with Progress(TextColumn(f"[bold]{what}[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.description}"), console=console) as bar:
-        task = bar.add_task("", total=len(jobs))
-        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
-            futures = {pool.submit(fn, *args): name for name, fn, args in jobs}
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> JobPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close(cancel=exc[0] is not None)
+
+    def close(self, cancel: bool = False) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+            self._pool = None
+
+    def run(self, jobs: list[tuple[str, Callable, tuple]], what: str,
+            tick: Callable[[], None] | None = None) -> dict[str, Any]:
+        """Run ``(name, fn, args)`` jobs; {name: result or the exception}.  ``tick`` is called
+        after every finished job (PhaseTimings.tick)."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        results: dict[str, Any] = {}
+        if not jobs:
+            return results
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_worker_init)
+        with Progress(TextColumn(f"[bold]{what}[/]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TextColumn("{task.description}"), console=console) as bar:
+            task = bar.add_task("", total=len(jobs))
+            futures = {self._pool.submit(fn, *args): name for name, fn, args in jobs}
             try:
                 for fut in as_completed(futures):
                     name = futures[fut]
@@ -398,12 +425,19 @@ def _run_parallel(jobs: list[tuple[str, Callable, tuple]], workers: int, what: s
                     if tick is not None:
                         tick()
             except BaseException:  # stopped (Ctrl-C): the queued jobs do not start; a re-run resumes
-                pool.shutdown(wait=False, cancel_futures=True)
+                self.close(cancel=True)
                 raise
-    return results
+        if any(isinstance(r, BrokenProcessPool) for r in results.values()):
+            self.close(cancel=True)  # a worker died: the next phase starts new ones
+        return results
 
 
 def run_experiment(exp: Experiment) -> Path:
+    with JobPool(exp.workers) as pool:
+        return _run_phases(exp, pool)
+
+
+def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     cfg, out = exp.config, exp.out
     timings = PhaseTimings(out / "timings.json")
     phase, tick = timings.run, timings.tick
@@ -415,19 +449,19 @@ def run_experiment(exp: Experiment) -> Path:
     done = set(json.loads(collected.read_text())) if collected.exists() else set()
     jobs = [] if done >= set(exp.tasks) else [
         ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))]
-    phase("collect", lambda: _run_parallel(jobs, 1, "collect", tick))
+    phase("collect", lambda: pool.run(jobs, "collect", tick))
 
     if "budget" in cfg:
         console.rule("budget: pilot runs, steps from validation loss")
-        phase("budget", lambda: run_budget(exp, data, tick))
+        phase("budget", lambda: run_budget(exp, data, pool, tick))
     steps = training_steps(exp)  # refuses without budget.json when the budget phase sets the steps
 
     experts = sorted({v.expert for v in exp.variants})
     console.rule("pretrain base policies")
-    phase("pretrain", lambda: _run_parallel(
+    phase("pretrain", lambda: pool.run(
         [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
           pretrain_overrides(cfg, steps[e]["pretrain"])))
-         for e in experts], exp.workers, "pretrain", tick))
+         for e in experts], "pretrain", tick))
 
     jobs = []
     for v in exp.variants:
@@ -437,7 +471,7 @@ def run_experiment(exp: Experiment) -> Path:
             jobs.append((v.run_name(seed), train_job,
                          (cfg["experts"][v.expert]["recipe"], str(data), str(out / "runs" / v.run_name(seed)), overrides)))
     console.rule(f"fine-tune {len(jobs)} runs")
-    phase("finetune", lambda: _run_parallel(jobs, exp.workers, "fine-tune", tick))
+    phase("finetune", lambda: pool.run(jobs, "fine-tune", tick))
 
     ev = cfg["eval"]
     results_dir = out / "results"
@@ -465,7 +499,7 @@ def run_experiment(exp: Experiment) -> Path:
                                  (str(out / "runs" / v.run_name(v.seeds[0]) / "final"), task, 1, int(ev["seed"]),
                                   int(ev.get("n_action_steps", 8)), "", str(rrd) + ".json", str(rrd))))
     console.rule(f"evaluate {len(jobs)} jobs")
-    phase("evaluate", lambda: _run_parallel(jobs, exp.workers, "evaluate", tick))
+    phase("evaluate", lambda: pool.run(jobs, "evaluate", tick))
 
     console.rule("report")
     from moss_plugins.sim.experiment.report import write_experiment_report
