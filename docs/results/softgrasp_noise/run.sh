@@ -9,7 +9,7 @@
 # episode), 100 episodes on seeds 400000-400099, disjoint from the experiment's 300000-300099 and
 # from collection.  All twelve results are reported, whichever mode wins.
 set -euo pipefail
-run=${1:?the experiment's --out directory}
+run=${1:?usage: run.sh RUN (the experiment --out directory)}
 out=$(dirname "$0")
 for variant in base moss_tactile; do
   for seed in 0 1 2; do
