@@ -68,3 +68,27 @@ def test_the_job_pool_keeps_its_workers_across_phases_and_replaces_a_broken_one(
         assert isinstance(died, BrokenProcessPool)
         after = pool.run([("c", os.getpid, ())], "phase 4")["c"]
         assert after != first and after != os.getpid()  # new workers, still not this process
+
+
+def _write_after(path: str, seconds: float) -> str:
+    time.sleep(seconds)
+    with open(path, "w") as f:
+        f.write("done")
+    return path
+
+
+@pytest.mark.slow  # a worker process
+def test_a_stop_cancels_the_queued_jobs_and_the_next_run_starts_new_workers(tmp_path):
+    jobs = [(f"job{i}", _write_after, (str(tmp_path / f"job{i}"), 0.3)) for i in range(6)]
+
+    def stop():
+        raise KeyboardInterrupt  # Ctrl-C as the first job finishes
+
+    with JobPool(1) as pool:
+        with pytest.raises(KeyboardInterrupt):
+            pool.run(jobs, "stopped", stop)
+        time.sleep(1.0)
+        # the running job and the executor's call queue (workers + 1 jobs) finish; the rest never start
+        done = sorted(p.name for p in tmp_path.iterdir())
+        assert 1 <= len(done) <= 1 + 1 + 2 and "job5" not in done, done
+        assert pool.run([("after", os.getpid, ())], "after")["after"] != os.getpid()

@@ -392,8 +392,11 @@ class JobPool:
         self.close(cancel=exc[0] is not None)
 
     def close(self, cancel: bool = False) -> None:
+        """Stop the workers once the jobs they hold are done; ``cancel``: the queued jobs never start.
+        (It waits: an executor dropped right after ``shutdown(wait=False)`` is collected before its
+        manager thread cancels anything, and then runs every queued job.)"""
         if self._pool is not None:
-            self._pool.shutdown(wait=not cancel, cancel_futures=cancel)
+            self._pool.shutdown(wait=True, cancel_futures=cancel)
             self._pool = None
 
     def run(self, jobs: list[tuple[str, Callable, tuple]], what: str,
