@@ -35,7 +35,12 @@ def test_soft_grasp_demonstrations_are_quiet_at_the_cup_and_lift_once_hold_shows
     env = MossSimEnv("SoftGrasp")
     frames, executed = [], []
     step = env.step
-    env.step = lambda a: (executed.append(np.asarray(a, np.float32).copy()), step(a))[1]
+
+    def recording_step(action):  # what the env executed, noise included
+        executed.append(np.asarray(action, np.float32).copy())
+        return step(action)
+
+    env.step = recording_step
     try:
         info = run_expert(env, seed=0, on_frame=lambda obs, a: frames.append((obs["observation.state"][9], a.copy())),
                           action_noise=TASKS["SoftGrasp"].demo_action_noise)

@@ -16,7 +16,7 @@ import torch
 
 from moss_core.policy import MossPolicy
 from moss_plugins.sim.env import MossSimEnv
-from moss_plugins.sim.execution import ChunkExecutor
+from moss_plugins.sim.evaluate import run_episode
 
 EPISODES = 8  # large cups
 TOUCH_N = 1.0
@@ -24,33 +24,33 @@ FLIP = 0.5  # mean gap over a chunk that means another command, not a nudge
 
 torch.set_num_threads(1)
 env = MossSimEnv("SoftGrasp")
+large = []  # the first EPISODES env seeds from 300000 with a large cup
+seed = 300000
+while len(large) < EPISODES:
+    if env.reset(seed=seed)[1]["hidden"]["large"]:
+        large.append(seed)
+    seed += 1
+
 for checkpoint in sys.argv[1:]:
     live, dead = MossPolicy.from_checkpoint(checkpoint), MossPolicy.from_checkpoint(checkpoint)
-    gaps, seed, done = [], 300000, 0
-    while done < EPISODES:
-        obs, info = env.reset(seed=seed)
-        if not env.task.hidden["large"]:
-            seed += 1
-            continue
-        live.reset(seed=seed)
-        dead.reset(seed=seed)
-        executor, touched = ChunkExecutor(8), False
-        for _ in range(env.horizon):
+    gaps = []
+    for seed in large:
+        touched = [False]  # a pad has felt the cup in this episode
+
+        def twin(step, obs, prediction, seed=seed, touched=touched):
+            """run_episode drives ``live``; the tactile-dead twin sees the same frames."""
+            if step == 0:
+                dead.reset(seed=seed)  # the same sampling noise as live's (run_episode resets it)
             frame = {**obs, "task": env.instruction}
-            touched = touched or float(np.abs(obs["observation.tactile"]).sum()) > TOUCH_N
-            if executor.needs_plan():
-                a = live.predict_action(frame).actions
-                b = dead.predict_action(frame, dead=("tactile",)).actions
-                if touched:
-                    gaps.append(float(np.abs(a[:8, 6] - b[:8, 6]).mean()))
-                executor.add_chunk(a)
-            else:
-                live.build_batch(frame)  # the frames between re-plans enter both past windows
-                dead.build_batch(frame, dead=("tactile",))
-            obs, _, terminated, truncated, info = env.step(executor.next_action())
-            if terminated or truncated:
-                break
-        seed, done = seed + 1, done + 1
+            touched[0] = touched[0] or float(np.abs(obs["observation.tactile"]).sum()) > TOUCH_N
+            if prediction is None:
+                dead.build_batch(frame, dead=("tactile",))  # a frame between re-plans enters its window
+                return
+            b = dead.predict_action(frame, dead=("tactile",)).actions
+            if touched[0]:
+                gaps.append(float(np.abs(prediction.actions[:8, 6] - b[:8, 6]).mean()))
+
+        run_episode(env, live, seed, 8, on_step=twin)
     gaps = np.array(gaps)
     print(f"{checkpoint}: {len(gaps)} re-plans after a touch; mean |grip(live) - grip(tactile dead)| "
           f"{gaps.mean():.3f} (the command spans -1..1); {int((gaps > FLIP).sum())} re-plans differ by more "

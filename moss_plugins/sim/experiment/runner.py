@@ -27,6 +27,7 @@ import os
 import time
 import tomllib
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -403,8 +404,6 @@ class JobPool:
             tick: Callable[[], None] | None = None) -> dict[str, Any]:
         """Run ``(name, fn, args)`` jobs; {name: result or the exception}.  ``tick`` is called
         after every finished job (PhaseTimings.tick)."""
-        from concurrent.futures.process import BrokenProcessPool
-
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         results: dict[str, Any] = {}
