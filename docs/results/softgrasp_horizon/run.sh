@@ -11,13 +11,16 @@
 # planned actions per chunk (the experiment executed 8), 100 episodes on seeds 400000-400099 (the
 # fresh seeds of docs/results/softgrasp_noise, where the 8-step rows were measured), flow noise
 # 'call' (the default).  All twelve results are reported, whichever setting wins; the wall time of
-# each evaluation goes to timings.tsv (the machine runs nothing else meanwhile).
+# each evaluation goes to timings.tsv (the machine runs nothing else meanwhile).  Seed 0's two
+# checkpoints are also re-run at 8 steps, last, for the time side by side (and as a check that the
+# stored 8-step results repeat).
 set -euo pipefail
 run=${1:?usage: run.sh RUN (the experiment --out directory)}
 out=$(dirname "$0")
-for steps in 4 2; do
+for steps in 4 2 8; do
   for variant in base moss_tactile; do
     for seed in 0 1 2; do
+      [ "$steps" = 8 ] && [ "$seed" != 0 ] && continue
       target="$out/${variant}_s${seed}_n${steps}.json"
       [ -f "$target" ] && continue
       start=$(date +%s)
