@@ -146,6 +146,22 @@ def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
     assert exp.config["eval"]["episodes"] >= 50
 
 
+@pytest.mark.parametrize("name", ["sim_table1", "sim_sort_long", "sim_softgrasp", "sim_softgrasp_long",
+                                  "sim_softgrasp_act1"])
+def test_every_shipped_experiment_loads_and_its_variants_make_valid_recipes(tmp_path, name):
+    from moss_core.recipe.schema import load_recipe
+
+    exp = load_experiment(f"recipes/{name}.toml", tmp_path / "out")
+    for v in exp.variants:
+        over = finetune_overrides(exp.config, v, v.seeds[0], tmp_path / "init", 10, 20)
+        recipe = load_recipe(exp.config["experts"][v.expert]["recipe"], dict(over))
+        assert all(getattr(recipe, k) == val for k, val in v.overrides.items()), v.name
+    if name == "sim_softgrasp_act1":
+        act1 = load_recipe("sim_gr00t_small", dict(finetune_overrides(
+            exp.config, {v.name: v for v in exp.variants}["moss_tactile_act1"], 0, tmp_path / "init", 10, 20)))
+        assert [use_act for *_, use_act in act1.stages()] == [True, True]  # stage 1 on L, the expert frozen
+
+
 def test_a_run_folder_from_before_the_validation_keys_is_still_recognised(tmp_path):
     """An explicit-steps experiment resumed over run folders written before validation_* existed."""
     from moss_core.recipe.schema import load_recipe

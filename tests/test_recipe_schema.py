@@ -57,5 +57,10 @@ def test_stage_plan_switches():
     assert names(base) == [("stage2", 5, True, True)] and base.modalities == []
     # no future prediction: stage 1 still trains only the streams (expert frozen), on L_act
     assert names(two, phy=False) == [("stage1", 3, False, True), ("stage2", 5, True, True)]
+    act1 = load_recipe("sim_pi0_small", ["stage1.steps=3", "stage2.steps=5", "stage1_action_loss=true"])
+    assert names(act1) == [("stage1", 3, False, True), ("stage2", 5, True, True)]  # expert frozen, on L
+    for other in ("one_stage=true", "variant=base"):
+        with pytest.raises(RecipeError, match="stage1_action_loss changes stage 1's loss"):
+            load_recipe("sim_pi0_small", ["stage1_action_loss=true", other])
     with pytest.raises(RecipeError, match="unknown recipe 'sim_gr00t_smal' \\(did you mean 'sim_gr00t_small'"):
         load_recipe("sim_gr00t_smal")

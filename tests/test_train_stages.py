@@ -28,7 +28,8 @@ def weights(run, name):
     return load_file(str(run / "checkpoints" / name / "model.safetensors"))
 
 
-@pytest.mark.parametrize("options", [[], ["silent_start=true"], ["stream_width=32"]], ids=["paper", "silent", "lean"])
+@pytest.mark.parametrize("options", [[], ["silent_start=true"], ["stream_width=32"], ["stage1_action_loss=true"]],
+                         ids=["paper", "silent", "lean", "act1"])
 @pytest.mark.parametrize("recipe", ["sim_pi0_small", "sim_gr00t_small"])
 def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path, recipe, options):
     init = prepare(load_recipe(recipe, TINY + options), data).model.state_dict()
@@ -45,7 +46,10 @@ def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path,
     assert any(not torch.equal(s2[k], s1[k]) for k in expert)  # stage 2 fine-tunes the expert
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["stage"] for m in lines] == ["stage1"] * 3 + ["stage2"] * 2
-    assert all(m["loss"] == pytest.approx(m["phy"]) for m in lines[:3])  # stage 1 optimises L_phy only
+    if "stage1_action_loss=true" in options:  # the streams learn on L while the expert stays frozen (above)
+        assert all(m["loss"] == pytest.approx(m["act"] + 0.1 * m["phy"], rel=1e-5) for m in lines[:3])
+    else:
+        assert all(m["loss"] == pytest.approx(m["phy"]) for m in lines[:3])  # stage 1 optimises L_phy only
     assert all(m["loss"] == pytest.approx(m["act"] + 0.1 * m["phy"], rel=1e-5) for m in lines[3:])
     final = load_file(str(run / "final" / "model.safetensors"))
     assert all(torch.equal(final[k], s2[k]) for k in s2)

@@ -72,6 +72,7 @@ class Recipe:
     silent_start: bool = False  # beyond the paper: streams' read gates start closed
     stream_width: int = 0  # beyond the paper: residual width of each stream, 0 = the expert's
     one_stage: bool = False
+    stage1_action_loss: bool = False  # beyond the paper: stage 1 on L_act + lambda_phy L_phy, the expert still frozen
     stage1: StageConfig = field(default_factory=StageConfig)
     stage2: StageConfig = field(default_factory=StageConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
@@ -104,12 +105,14 @@ class Recipe:
         no L_phy (future_prediction=False, single_stream): stage 1 still trains only the new
                     physical parameters with the expert frozen, on L_act, so the ablation
                     changes one thing (the prediction objective) and keeps the step budget.
+        stage1_action_loss (beyond the paper): stage 1 trains the streams on L, the expert
+                    still frozen, so what a stream writes is read by the expert from the start.
         """
         if self.one_stage:
             joint = dataclasses.replace(self.stage2, steps=self.stage1.steps + self.stage2.steps)
             return [("joint", joint, True, True)]
         skip1 = self.variant == "base" or self.stage1.steps == 0
-        out = [] if skip1 else [("stage1", self.stage1, False, not has_phy)]
+        out = [] if skip1 else [("stage1", self.stage1, False, not has_phy or self.stage1_action_loss)]
         return out + [("stage2", self.stage2, True, True)]
 
     def to_dict(self) -> dict[str, Any]:
@@ -139,6 +142,9 @@ class Recipe:
         if self.variant == "single_stream" and (self.silent_start or self.stream_width):
             raise RecipeError("silent_start and stream_width shape the decoupled streams; variant 'single_stream' "
                               "has none (use variant \"moss\" or leave them off)")
+        if self.stage1_action_loss and (self.one_stage or self.variant == "base"):
+            raise RecipeError("stage1_action_loss changes stage 1's loss; "
+                              + ("one_stage=true has no stage 1" if self.one_stage else "variant 'base' skips stage 1"))
         if not 0.0 <= self.validation_episodes < 1.0:
             raise RecipeError(f"validation_episodes must be in [0, 1) (a fraction of each task's episodes), "
                               f"got {self.validation_episodes}")
