@@ -178,3 +178,22 @@ def test_a_run_folder_from_before_the_validation_keys_is_still_recognised(tmp_pa
     assert train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), overrides) == str(run)
     with pytest.raises(ExperimentError, match=r"other settings \(validation_episodes"):
         train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), {**overrides, "validation_episodes": 0.1})
+
+
+def test_fine_tunes_copied_with_their_pretraining_are_reused_and_other_weights_are_not(tmp_path):
+    """A copied experiment directory: run.json names the pretraining under the old path."""
+    from moss_core.recipe.schema import load_recipe
+    from moss_plugins.sim.experiment.runner import train_job
+
+    for where, content in (("old", b"w0"), ("new", b"w0"), ("other", b"w1")):
+        (tmp_path / where / "final").mkdir(parents=True)
+        (tmp_path / where / "final" / "model.safetensors").write_bytes(content)
+    overrides = {"modalities": ["tactile"], "stage2.steps": 20, "seed": 0}
+    run = tmp_path / "run"
+    (run / "final").mkdir(parents=True)
+    args = [f"{k}={json.dumps(v)}" for k, v in {**overrides, "init_from": str(tmp_path / "old" / "final")}.items()]
+    (run / "run.json").write_text(json.dumps({"recipe": load_recipe("sim_gr00t_small", args).to_dict()}))
+    moved = {**overrides, "init_from": str(tmp_path / "new" / "final")}
+    assert train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), moved) == str(run)
+    with pytest.raises(ExperimentError, match=r"other settings \(init_from\)"):
+        train_job("sim_gr00t_small", str(tmp_path / "data"), str(run), {**overrides, "init_from": str(tmp_path / "other" / "final")})

@@ -22,6 +22,7 @@ start without it).  Without ``[budget]`` the config fixes the steps explicitly
 from __future__ import annotations
 
 import copy
+import filecmp
 import json
 import os
 import time
@@ -211,7 +212,8 @@ def train_job(recipe: str, data: str, out: str, overrides: dict[str, Any]) -> st
         default = Recipe().to_dict()  # a key the run predates had its default value then
         saved = {**default, **json.loads((out_p / "run.json").read_text())["recipe"]}
         wanted = load_recipe(recipe, args).to_dict()
-        differ = sorted(k for k in wanted if k != "name" and saved.get(k) != wanted[k])
+        differ = sorted(k for k in wanted if k != "name" and saved.get(k) != wanted[k]
+                        and not (k == "init_from" and same_weights(saved[k], wanted[k])))
         if differ:
             raise ExperimentError(f"{out} was trained with other settings ({', '.join(differ)}); "
                                   "delete it or use another --out")
@@ -220,6 +222,14 @@ def train_job(recipe: str, data: str, out: str, overrides: dict[str, Any]) -> st
     resume = out_p.exists() and any(out_p.iterdir())
     train(recipe if not resume else None, data if not resume else None, out, None if resume else args, resume=resume)
     return out
+
+
+def same_weights(a: str, b: str) -> bool:
+    """Two init_from checkpoints hold the same weights (byte-identical model.safetensors): an
+    experiment directory copied or moved elsewhere keeps its fine-tunes, whose run.json still names
+    the pretraining under the old path."""
+    fa, fb = Path(a) / "model.safetensors", Path(b) / "model.safetensors"
+    return bool(a and b) and fa.is_file() and fb.is_file() and filecmp.cmp(fa, fb, shallow=False)
 
 
 def eval_job(checkpoint: str, task: str, episodes: int, seed: int, n_action_steps: int, condition: str,
