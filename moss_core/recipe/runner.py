@@ -6,7 +6,8 @@
 
 Switches: ``one_stage`` (one stage on L for stage1.steps + stage2.steps), ``variant="base"``
 (no streams, stage 1 skipped, L = L_act), ``future_prediction=False`` (no L_phy, so no
-stage 1), ``single_stream`` (physical tokens inside the expert; same recipe), ``init_from``
+stage 1), ``single_stream`` (physical tokens inside the expert; same recipe),
+``stage1_action_loss`` (beyond the paper: stage 1 on L, the expert still frozen), ``init_from``
 (start expert. and backbone. from a base run's checkpoint; streams stay freshly initialised).
 
 Exact resume: the batch at global step s, the modality-dropout draw and the flow noise
