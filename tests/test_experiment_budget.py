@@ -147,7 +147,7 @@ def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["sim_table1", "sim_sort_long", "sim_softgrasp", "sim_softgrasp_long",
-                                  "sim_softgrasp_act1"])
+                                  "sim_softgrasp_act1", "sim_softgrasp_swap"])
 def test_every_shipped_experiment_loads_and_its_variants_make_valid_recipes(tmp_path, name):
     from moss_core.recipe.schema import load_recipe
 

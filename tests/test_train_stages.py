@@ -72,6 +72,33 @@ def test_base_then_init_from_loads_expert_and_backbone_only(data, tmp_path):
             assert torch.equal(v, fresh[k]), k
 
 
+def test_draw_seed_moves_the_training_draws_and_not_the_initial_weights(data, tmp_path):
+    from moss_core.recipe import distributed as dist_
+    from moss_core.recipe.runner import make_batch, step_generator
+
+    prep = {k: prepare(load_recipe("sim_gr00t_small", TINY + ["modality_dropout=0.5", *over]), data)
+            for k, over in {"s0": ["seed=0"], "s0d1": ["seed=0", "draw_seed=1"], "s1": ["seed=1"],
+                            "s1d0": ["seed=1", "draw_seed=0"]}.items()}
+    init = {k: p.model.state_dict() for k, p in prep.items()}
+    same = lambda a, b: all(torch.equal(a[k], b[k]) for k in a)  # noqa: E731
+    assert same(init["s0"], init["s0d1"]) and same(init["s1"], init["s1d0"])  # seed fixes the weights
+    assert not same(init["s0"], init["s1"])
+    ctx = dist_.DistContext()
+    batches = {k: make_batch(p, 3, ctx) for k, p in prep.items()}
+    for a, b in (("s1d0", "s0"), ("s0d1", "s1")):  # the batch rows and the modality dropout follow the draws
+        assert all(torch.equal(batches[a][k], batches[b][k]) for k in batches[a] if torch.is_tensor(batches[a][k]))
+    assert any(not torch.equal(batches["s0"][k], batches["s1"][k]) for k in batches["s0"] if torch.is_tensor(batches["s0"][k]))
+    eps = {k: torch.randn(4, generator=step_generator(p.recipe.draws, 3, 0, torch.device("cpu"))) for k, p in prep.items()}
+    assert torch.equal(eps["s1d0"], eps["s0"]) and not torch.equal(eps["s0"], eps["s1"])  # the flow noise too
+    # the default (-1) is the run it always was: a run with draw_seed unset repeats bit for bit
+    runs = [train("sim_gr00t_small", data, tmp_path / name, TINY + ["stage1.steps=1", "stage2.steps=2", *over])
+            for name, over in (("a", []), ("b", ["draw_seed=-1"]), ("c", ["draw_seed=5"]))]
+    w = [load_file(str(r / "final" / "model.safetensors")) for r in runs]
+    assert same(w[0], w[1]) and not same(w[0], w[2])
+    with pytest.raises(RecipeError, match="draw_seed must be >= 0, or -1"):
+        load_recipe("sim_gr00t_small", ["draw_seed=-2"])
+
+
 def test_one_stage_trains_everything_from_the_start(data, tmp_path):
     run = train("sim_pi0_small", data, tmp_path / "one", TINY + ["one_stage=true", "stage1.steps=1", "stage2.steps=1"])
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

@@ -11,7 +11,8 @@ stage 1), ``single_stream`` (physical tokens inside the expert; same recipe),
 (start expert. and backbone. from a base run's checkpoint; streams stay freshly initialised).
 
 Exact resume: the batch at global step s, the modality-dropout draw and the flow noise
-(eps, tau) are pure functions of (seed, s, rank); optimiser + scheduler state are saved with
+(eps, tau) are pure functions of (seed, s, rank) (``draw_seed`` in place of seed where it is
+set: ``seed`` alone then fixes the initial weights); optimiser + scheduler state are saved with
 each checkpoint, so ``resume`` after a stop at any step ends with the weights of an
 uninterrupted run.  Everything the run needs is checked (recipe, data, model) before the
 run directory is touched.
@@ -101,6 +102,8 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         expert_overrides=dict(recipe.expert_overrides) or None, weights=recipe.weights or None,
         fused_streams=recipe.fused_streams, silent_start=recipe.silent_start, stream_width=recipe.stream_width,
     )
+    if recipe.draw_seed >= 0:  # the layers' dropout draws from here on, apart from the initial weights
+        torch.manual_seed(recipe.draw_seed)
     inputs = model.backbone.inputs()
     check_keys(features, [i.key for i in inputs if i.required], root)
     present = [i for i in inputs if i.key in features]
@@ -180,7 +183,7 @@ def step_generator(seed: int, step: int, rank: int, device: torch.device) -> tor
 def make_batch(prep: Prepared, step: int, ctx: dist_.DistContext) -> dict[str, Any]:
     r = prep.recipe
     rows = prep.train_rows  # every frame, or those outside the held-out validation episodes
-    idx = rows[batch_indices(r.seed, step, len(rows), r.batch_size, ctx.rank, ctx.world)]
+    idx = rows[batch_indices(r.draws, step, len(rows), r.batch_size, ctx.rank, ctx.world)]
     return batch_of_rows(prep, idx, ctx, step)
 
 
@@ -192,7 +195,7 @@ def batch_of_rows(prep: Prepared, idx: np.ndarray, ctx: dist_.DistContext, step:
     for k in prep.frame_keys:
         raw[k] = torch.from_numpy(prep.dataset.frames(k, idx))
     if r.modality_dropout > 0 and step is not None:
-        keep = dropout_mask(r.seed, step, ctx.rank, len(idx), list(prep.model.config.modalities), r.modality_dropout)
+        keep = dropout_mask(r.draws, step, ctx.rank, len(idx), list(prep.model.config.modalities), r.modality_dropout)
         for m, present in keep.items():
             raw[f"observation.{m}.present"] = torch.from_numpy(present)
     batch = prep.normalizer(raw)
@@ -416,7 +419,7 @@ def _train(rec: Recipe, data, out: Path, ctx: dist_.DistContext, state: dict | N
             t_log, n_log = time.perf_counter(), 0
             while step < min(end, stop):
                 batch = make_batch(prep, step, ctx)
-                gen = step_generator(rec.seed, step, ctx.rank, ctx.device)
+                gen = step_generator(rec.draws, step, ctx.rank, ctx.device)
                 terms = wrapped(batch, rec.lambda_phy, use_act, gen)
                 _check_finite_loss(terms, step + 1, name, out, ctx)
                 opt.zero_grad(set_to_none=True)

@@ -81,6 +81,7 @@ class Recipe:
     lambda_phy: float = 0.1
     modality_dropout: float = 0.0
     seed: int = 0
+    draw_seed: int = -1  # the training draws (batches, dropouts, flow noise) from their own seed; -1: from seed
     checkpoint_every: int = 1000
     checkpoint_keep: int = 2  # newest step checkpoints kept; >= 2 leaves a fallback if the latest is damaged
     log_every: int = 10
@@ -96,6 +97,12 @@ class Recipe:
     description: str = ""
 
     # -- derived ---------------------------------------------------------------------------
+    @property
+    def draws(self) -> int:
+        """The seed of the training draws: batch order, modality dropout, flow noise (eps, tau)
+        and the layers' dropout.  ``seed`` alone fixes the initial weights."""
+        return self.seed if self.draw_seed < 0 else self.draw_seed
+
     def stages(self, has_phy: bool = True) -> list[tuple[str, StageConfig, bool, bool]]:
         """[(name, config, train_expert, use_action_loss)] in order, after the switches.
 
@@ -137,6 +144,8 @@ class Recipe:
             st = getattr(self, s)
             if st.steps < 0 or st.warmup < 0 or st.lr <= 0:
                 raise RecipeError(f"{s}: steps and warmup must be >= 0 and lr > 0, got {st}")
+        if self.draw_seed < -1:
+            raise RecipeError(f"draw_seed must be >= 0, or -1 to draw from seed, got {self.draw_seed}")
         if self.stream_width < 0:
             raise RecipeError(f"stream_width must be >= 0 (0 = the expert's width), got {self.stream_width}")
         if self.variant == "single_stream" and (self.silent_start or self.stream_width):
