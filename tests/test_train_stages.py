@@ -90,7 +90,7 @@ def test_draw_seed_moves_the_training_draws_and_not_the_initial_weights(data, tm
     assert any(not torch.equal(batches["s0"][k], batches["s1"][k]) for k in batches["s0"] if torch.is_tensor(batches["s0"][k]))
     eps = {k: torch.randn(4, generator=step_generator(p.recipe.draws, 3, 0, torch.device("cpu"))) for k, p in prep.items()}
     assert torch.equal(eps["s1d0"], eps["s0"]) and not torch.equal(eps["s0"], eps["s1"])  # the flow noise too
-    # the default (-1) is the run it always was: a run with draw_seed unset repeats bit for bit
+    # draw_seed=-1 is the default run, bit for bit; another draw seed trains other weights
     runs = [train("sim_gr00t_small", data, tmp_path / name, TINY + ["stage1.steps=1", "stage2.steps=2", *over])
             for name, over in (("a", []), ("b", ["draw_seed=-1"]), ("c", ["draw_seed=5"]))]
     w = [load_file(str(r / "final" / "model.safetensors")) for r in runs]
