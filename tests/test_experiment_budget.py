@@ -6,6 +6,8 @@ stream_width rows reaching the training runs."""
 from __future__ import annotations
 
 import json
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -146,12 +148,15 @@ def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
     assert exp.config["eval"]["episodes"] >= 50
 
 
-@pytest.mark.parametrize("name", ["sim_table1", "sim_sort_long", "sim_softgrasp", "sim_softgrasp_long",
-                                  "sim_softgrasp_act1", "sim_softgrasp_swap"])
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+SHIPPED_EXPERIMENTS = sorted(p.stem for p in RECIPES.glob("*.toml") if "variants" in tomllib.loads(p.read_text()))
+
+
+@pytest.mark.parametrize("name", SHIPPED_EXPERIMENTS)
 def test_every_shipped_experiment_loads_and_its_variants_make_valid_recipes(tmp_path, name):
     from moss_core.recipe.schema import load_recipe
 
-    exp = load_experiment(f"recipes/{name}.toml", tmp_path / "out")
+    exp = load_experiment(RECIPES / f"{name}.toml", tmp_path / "out")
     for v in exp.variants:
         over = finetune_overrides(exp.config, v, v.seeds[0], tmp_path / "init", 10, 20)
         recipe = load_recipe(exp.config["experts"][v.expert]["recipe"], dict(over))
