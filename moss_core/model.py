@@ -25,6 +25,8 @@ Options beyond the paper (both off by default, the paper-faithful model):
                       kv heads, head_dim, depth and block kinds stay the expert's, so joint
                       attention is unchanged (Q/K/V project up to heads x head_dim, the output
                       projection back down).  0 = the expert's width.
+A third, ``init_streams_from_expert`` (recipe ``stream_init = "expert"``), is a way to
+initialise, not a shape: the streams' members start as copies of the action member.
 
 Objective (paper §3.3): L = L_act + lambda_phy * L_phy,
     L_act = || v_psi - target(A_t, eps) ||^2,
@@ -260,6 +262,36 @@ class MossModel(nn.Module):
         """Switch between the per-stream and the fused path (the weights are the same)."""
         self.config = dataclasses.replace(self.config, fused_streams=bool(on))
         return self
+
+    def init_streams_from_expert(self) -> dict[str, list[str]]:
+        """Beyond the paper (recipe ``stream_init = "expert"``; the paper's streams start random):
+        every stream's member starts as a copy of the action member, in the spirit of
+        ControlNet's trainable copy.  Each member tensor whose name and shape the action member
+        shares is copied (the transformer blocks, the time embedding, the output norms: so
+        the stream's keys and values start in the expert's own space); the rest (the
+        modality's encoder and head, the future encoder, position embeddings, read gates)
+        keeps its random initialisation.  Call it once the expert's weights are loaded; the
+        copies are new tensors, trained apart from the expert's.  -> {m: copied names}."""
+        if self.config.variant != "moss" or not self.streams:
+            raise ValueError(f"stream_init 'expert' copies the action member into the decoupled streams; this model "
+                             f"(variant '{self.config.variant}', modalities {list(self.config.modalities)}) has none")
+        source = self.expert.members()[self.expert.action_index].state_dict()
+        copied = {}
+        for m, stream in self.streams.items():
+            if stream.member.width != self.expert.width:
+                raise ValueError(f"stream_init 'expert' needs streams at the expert's width {self.expert.width}; "
+                                 f"stream '{m}' has width {stream.member.width} (stream_width 0 keeps the expert's)")
+            names = []
+            with torch.no_grad():
+                for name, t in stream.member.state_dict().items():
+                    if name in source and source[name].shape == t.shape:
+                        t.copy_(source[name])
+                        names.append(name)
+            if not names:
+                raise ValueError(f"stream_init 'expert': stream '{m}' shares no tensor (name and shape) with the action "
+                                 f"member of expert '{self.expert.name}'")
+            copied[m] = names
+        return copied
 
     # -- parameter groups (the recipe freezes by group) ---------------------------------------
     def expert_parameters(self):

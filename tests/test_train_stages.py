@@ -28,8 +28,9 @@ def weights(run, name):
     return load_file(str(run / "checkpoints" / name / "model.safetensors"))
 
 
-@pytest.mark.parametrize("options", [[], ["silent_start=true"], ["stream_width=32"], ["stage1_action_loss=true"]],
-                         ids=["paper", "silent", "lean", "act1"])
+@pytest.mark.parametrize("options", [[], ["silent_start=true"], ["stream_width=32"], ["stage1_action_loss=true"],
+                                     ['stream_init="expert"']],
+                         ids=["paper", "silent", "lean", "act1", "copy"])
 @pytest.mark.parametrize("recipe", ["sim_pi0_small", "sim_gr00t_small"])
 def test_stage1_trains_streams_only_then_stage2_moves_the_expert(data, tmp_path, recipe, options):
     init = prepare(load_recipe(recipe, TINY + options), data).model.state_dict()
@@ -97,6 +98,40 @@ def test_draw_seed_moves_the_training_draws_and_not_the_initial_weights(data, tm
     assert same(w[0], w[1]) and not same(w[0], w[2])
     with pytest.raises(RecipeError, match="draw_seed must be >= 0, or -1"):
         load_recipe("sim_gr00t_small", ["draw_seed=-2"])
+
+
+@pytest.mark.parametrize("recipe", ["sim_pi0_small", "sim_gr00t_small"])
+def test_stream_init_expert_copies_the_loaded_action_member_into_each_stream_and_nothing_else(data, tmp_path, recipe):
+    base = train(recipe, data, tmp_path / "base", TINY + ["variant=base", "stage2.steps=2"])
+    init_from = [f'init_from="{base}"']
+    paper = prepare(load_recipe(recipe, TINY + init_from), data).model
+    copy = prepare(load_recipe(recipe, TINY + init_from + ['stream_init="expert"']), data).model
+    action = copy.expert.members()[copy.expert.action_index].state_dict()  # the base run's trained weights
+    assert all(torch.equal(v, paper.expert.members()[paper.expert.action_index].state_dict()[k]) for k, v in action.items())
+    copied = 0
+    for m, stream in copy.streams.items():
+        own, rnd = stream.member.state_dict(), paper.streams[m].member.state_dict()
+        for name, t in own.items():
+            if name in action and action[name].shape == t.shape:  # a copy of the action member's tensor
+                assert torch.equal(t, action[name]) and t.data_ptr() != action[name].data_ptr(), (m, name)
+                copied += t.numel()
+            else:  # the modality's own parts keep the seed's random initialisation
+                assert torch.equal(t, rnd[name]), (m, name)
+        assert any(not torch.equal(own[k], rnd[k]) for k in own)
+    assert copied > 0.8 * sum(p.numel() for p in copy.streams.parameters() if p.dim() > 1) / 2
+    # everything outside the stream members (expert, backbone, encoders, heads) is the paper run's
+    members = {f"streams.{m}.member.{k}" for m, s_ in copy.streams.items() for k in s_.member.state_dict()}
+    rnd = paper.state_dict()
+    assert all(torch.equal(v, rnd[k]) for k, v in copy.state_dict().items() if k not in members)
+    for bad, why in (("variant=base", "variant 'base' has no decoupled streams"),
+                     ('variant="single_stream"', "variant 'single_stream' has no decoupled streams"),
+                     ("stream_width=32", "stream_width must stay 0")):
+        with pytest.raises(RecipeError, match=why):
+            load_recipe(recipe, ['stream_init="expert"', bad])
+    with pytest.raises(RecipeError, match="stream_init 'copy' not in random, expert"):
+        load_recipe(recipe, ['stream_init="copy"'])
+    with pytest.raises(ValueError, match="variant 'base', modalities \\[\\]\\) has none"):  # the model's own check
+        prepare(load_recipe(recipe, TINY + ["variant=base"]), data).model.init_streams_from_expert()
 
 
 def test_one_stage_trains_everything_from_the_start(data, tmp_path):

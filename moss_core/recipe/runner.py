@@ -8,7 +8,9 @@ Switches: ``one_stage`` (one stage on L for stage1.steps + stage2.steps), ``vari
 (no streams, stage 1 skipped, L = L_act), ``future_prediction=False`` (no L_phy, so no
 stage 1), ``single_stream`` (physical tokens inside the expert; same recipe),
 ``stage1_action_loss`` (beyond the paper: stage 1 on L, the expert still frozen), ``init_from``
-(start expert. and backbone. from a base run's checkpoint; streams stay freshly initialised).
+(start expert. and backbone. from a base run's checkpoint; streams stay freshly initialised),
+``stream_init="expert"`` (beyond the paper: the streams' members start as copies of the action
+member, taken after ``init_from`` or ``weights`` are loaded).
 
 Exact resume: the batch at global step s, the modality-dropout draw and the flow noise
 (eps, tau) are pure functions of (seed, s, rank) (``draw_seed`` in place of seed where it is
@@ -119,6 +121,11 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
         raise DatasetError(f"dataset {root} has no frames")
     if recipe.init_from:
         load_init(model, recipe.init_from)
+    if recipe.stream_init == "expert":  # after the expert's weights are in: the streams copy those
+        try:
+            model.init_streams_from_expert()
+        except ValueError as exc:
+            raise RecipeError(str(exc)) from None
     specs = {m: REGISTRY.get("modalities", m) for m in model.config.modalities}
     normalizer = Normalizer.from_dataset(ds, processor_modes(model.config, specs, vectors))
     windows = WindowedDataset(ds, horizon=model.config.horizon, modalities=list(model.config.modalities),

@@ -22,6 +22,7 @@ from typing import Any, Mapping
 VARIANTS = ("moss", "single_stream", "base")
 STRATEGIES = ("ddp", "fsdp")
 SCHEDULES = ("cosine", "constant")
+STREAM_INITS = ("random", "expert")  # the paper's random streams | copies of the action member
 
 
 class RecipeError(ValueError):
@@ -82,6 +83,7 @@ class Recipe:
     modality_dropout: float = 0.0
     seed: int = 0
     draw_seed: int = -1  # the training draws (batches, dropouts, flow noise) from their own seed; -1: from seed
+    stream_init: str = "random"  # "random" (the paper) | "expert": stream members start as copies of the action member
     checkpoint_every: int = 1000
     checkpoint_keep: int = 2  # newest step checkpoints kept; >= 2 leaves a fallback if the latest is damaged
     log_every: int = 10
@@ -146,6 +148,12 @@ class Recipe:
                 raise RecipeError(f"{s}: steps and warmup must be >= 0 and lr > 0, got {st}")
         if self.draw_seed < -1:
             raise RecipeError(f"draw_seed must be >= 0, or -1 to draw from seed, got {self.draw_seed}")
+        if self.stream_init not in STREAM_INITS:
+            raise RecipeError(f"stream_init '{self.stream_init}' not in {', '.join(STREAM_INITS)}")
+        if self.stream_init == "expert" and (self.variant != "moss" or self.stream_width):
+            raise RecipeError("stream_init \"expert\" copies the action member into the decoupled streams at the "
+                              "expert's width; " + (f"variant '{self.variant}' has no decoupled streams"
+                                                    if self.variant != "moss" else "stream_width must stay 0"))
         if self.stream_width < 0:
             raise RecipeError(f"stream_width must be >= 0 (0 = the expert's width), got {self.stream_width}")
         if self.variant == "single_stream" and (self.silent_start or self.stream_width):

@@ -43,7 +43,7 @@ KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "budget", "pr
              "experts", "variants", "tables", "quick", "decisions"}
 VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions", "one_stage", "future_prediction",
                 "modality_dropout", "shared_tau", "lambda_phy", "silent_start", "stream_width",
-                "stage1_action_loss", "draw_seed"}
+                "stage1_action_loss", "draw_seed", "stream_init"}
 BUDGET_KEYS = {"pilots", "validation_episodes", "validation_every", "validation_frames", "window", "min_improvement",
                "pretrain_max_steps", "stage1_max_steps", "stage2_max_steps"}
 EXPLICIT_STEPS = (("pretrain", "steps"), ("finetune", "stage1_steps"), ("finetune", "stage2_steps"))
