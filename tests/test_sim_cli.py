@@ -49,6 +49,7 @@ def test_collect_writes_a_readable_dataset(tmp_path):
         (["eval", "nowhere", "--task", "BoardWipe"], "checkpoint nowhere does not exist"),
         (["eval", ".", "--task", "Wipe", "--episodes", "2"], "known tasks"),
         (["eval", ".", "--task", "BoardWipe", "--episodes", "-1"], "--episodes must be a positive int"),
+        (["eval", ".", "--task", "BoardWipe", "--num-steps", "0"], "--num-steps must be a positive int"),
     ],
 )
 def test_bad_input_is_one_line_and_nonzero(args, message):
@@ -117,6 +118,8 @@ def test_evaluate_rejects_bad_input():
         evaluate(None, "Nope", episodes=1)
     with pytest.raises(ValueError, match="episodes must be a positive int"):
         evaluate(None, "BoardWipe", episodes=0)
+    with pytest.raises(ValueError, match="num_steps must be a positive int"):
+        evaluate(None, "BoardWipe", episodes=1, num_steps=0)
 
 
 def test_wilson_interval_properties():
@@ -137,7 +140,7 @@ def test_collect_train_eval_end_to_end(tmp_path):
     assert res.exit_code == 0, res.output
     rrd = tmp_path / "ep.rrd"
     res = runner.invoke(app, ["eval", str(run), "--task", "BoardWipe", "--episodes", "1", "--out", str(out),
-                              "--dead", "torque", "--zero", "tactile", "--rerun", str(rrd)])
+                              "--dead", "torque", "--zero", "tactile", "--rerun", str(rrd), "--num-steps", "2"])
     assert res.exit_code == 0, res.output
     from moss_core.viz.rerun_recording import entities
 
@@ -146,4 +149,5 @@ def test_collect_train_eval_end_to_end(tmp_path):
     assert "95% Wilson CI" in res.output
     r = json.loads(out.read_text())
     assert r["episodes"] == 1 and r["settings"]["dead"] == ["torque"] and r["settings"]["zero"] == ["tactile"]
+    assert r["settings"]["num_steps"] == 2  # the flow's integration steps, not the expert's 4
     assert 0 < r["per_episode"][0]["steps"] <= 110

@@ -109,3 +109,20 @@ def test_episode_noise_starts_every_replan_from_one_x0(run):
     assert not torch.equal(fresh[0], fresh[1]) and torch.equal(fresh[0], same[0][0])
     with pytest.raises(ValueError, match="noise must be one of call, episode"):
         MossPolicy.from_checkpoint(out, noise="sometimes")
+
+
+def test_evaluation_num_steps_reaches_every_sample_call(run):
+    """evaluate(num_steps=) sets the policy's flow integration steps (recorded in the settings);
+    None keeps the expert's own (pi0: 10)."""
+    from moss_plugins.sim.evaluate import _load, integration_steps
+
+    data, out = run
+    obs = obs_at(LeRobotDataset(data), 3)
+    policy = MossPolicy.from_checkpoint(out)
+    assert integration_steps(_load(policy)) == policy.model.expert.config.num_inference_steps == 10
+    seen, real = [], policy.model.sample
+    policy.model.sample = lambda batch, **kw: seen.append(kw["num_steps"]) or real(batch, **kw)
+    _load(policy, num_steps=3)
+    policy.predict_action(obs)
+    policy.predict_action(obs)
+    assert seen == [3, 3] and integration_steps(policy) == 3

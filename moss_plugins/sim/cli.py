@@ -101,6 +101,8 @@ def register(app: typer.Typer) -> None:
                                     "chunk committed to and inpaint the new chunk from them (0 = off)"),
         noise: Optional[str] = typer.Option(None, "--noise", help="sampling noise: 'call' (new at every re-plan) "
                                             "or 'episode' (one x_0 per episode); default: the policy's"),
+        num_steps: Optional[int] = typer.Option(None, "--num-steps", help="flow integration steps per policy call "
+                                                "(default: the expert's, gr00t_n15 4, pi0 10)"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="record the first episode (seed --seed) while it "
                                              "is evaluated to this .rrd: signals, predicted futures, attention, events"),
         modality: List[str] = typer.Option([], "--modality", help="extra registered modality for the env to observe "
@@ -114,6 +116,8 @@ def register(app: typer.Typer) -> None:
         _check_task(task)
         if episodes <= 0:
             fail(f"--episodes must be a positive int, got {episodes}")
+        if num_steps is not None and num_steps <= 0:
+            fail(f"--num-steps must be a positive int, got {num_steps}")
         if not checkpoint.exists():
             fail(f"checkpoint {checkpoint} does not exist")
         from moss_core.policy import MossPolicy
@@ -138,7 +142,7 @@ def register(app: typer.Typer) -> None:
             with handled(EvalWorkerError):
                 res = evaluate(policy, task, episodes, seed=seed, n_action_steps=n_action_steps, dead=dead, zero=zero,
                                modalities=modality, workers=workers, on_episode=tick, rerun=rerun,
-                               ensemble=ensemble, noise=noise, inpaint=inpaint)
+                               ensemble=ensemble, noise=noise, inpaint=inpaint, num_steps=num_steps)
         lo, hi = res["ci95"]
         typer.echo(f"{task}: success {res['successes']}/{res['episodes']} = {res['success_rate']:.1%} "
                    f"(95% Wilson CI {lo:.1%}-{hi:.1%})")

@@ -140,15 +140,28 @@ class EvalWorkerError(RuntimeError):
     """An evaluation worker process died (killed, out of memory, a crash in native code)."""
 
 
-def _load(policy, noise: str | None = None):
-    """A checkpoint path -> MossPolicy; ``noise`` (MossPolicy.NOISE_MODES) overrides its noise mode."""
+def _load(policy, noise: str | None = None, num_steps: int | None = None):
+    """A checkpoint path -> MossPolicy; ``noise`` (MossPolicy.NOISE_MODES) overrides its noise
+    mode, ``num_steps`` its flow integration steps per call."""
     if isinstance(policy, (str, Path)):
         from moss_core.policy import MossPolicy
 
         policy = MossPolicy.from_checkpoint(policy)
     if noise is not None:
         policy.noise = noise
+    if num_steps is not None:
+        policy.num_steps = num_steps
     return policy
+
+
+def integration_steps(policy) -> int | None:
+    """The flow integration steps a policy's calls use: its own ``num_steps``, else its
+    expert's ``num_inference_steps`` (None for a stand-in without a model)."""
+    steps = getattr(policy, "num_steps", None)
+    if steps is None:
+        steps = getattr(getattr(getattr(getattr(policy, "model", None), "expert", None), "config", None),
+                        "num_inference_steps", None)
+    return steps
 
 
 def _worker_init(policy, task: str, env_kwargs: dict, execution: dict | None = None) -> None:
@@ -186,7 +199,8 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
              dead: Iterable[str] = (), zero: Iterable[str] = (), modalities: Sequence[str] = (),
              workers: int = 1, on_episode: Callable[[int, dict], None] | None = None,
              rerun: str | Path | None = None, torch_threads: int | None = 1, ensemble: int = 1,
-             ensemble_decay: float = 0.01, noise: str | None = None, inpaint: int = 0) -> dict[str, Any]:
+             ensemble_decay: float = 0.01, noise: str | None = None, inpaint: int = 0,
+             num_steps: int | None = None) -> dict[str, Any]:
     """Run ``episodes`` episodes (seeds seed..seed+episodes-1) -> summary dict (JSON-able).
 
     policy:    a MossPolicy-like object, or a checkpoint path (loaded here first, so a broken
@@ -199,6 +213,8 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
     n_action_steps, ensemble, ensemble_decay, inpaint: how chunks are executed (moss_plugins.sim.execution).
     noise:     MossPolicy's sampling-noise mode ("call" draws new noise at every re-plan, "episode"
                reuses one x_0 per episode), None keeps the policy's.
+    num_steps: flow integration (Euler) steps per policy call, None keeps the policy's (its
+               expert's ``num_inference_steps``: gr00t_n15 4, pi0 10); recorded in the settings.
     on_episode(i, record) is called as each episode finishes (progress bars).
     A worker that dies raises EvalWorkerError at once, naming the seeds it left unfinished."""
     from moss_plugins.sim.env import make_task
@@ -215,9 +231,11 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
     ChunkExecutor(n_action_steps, ensemble, ensemble_decay, inpaint)  # bad settings fail before any episode runs
     if noise is not None and noise not in ("call", "episode"):
         raise ValueError(f"noise must be 'call' or 'episode' (or None: the policy's own), got {noise!r}")
+    if num_steps is not None and (isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1):
+        raise ValueError(f"num_steps must be a positive int (or None: the policy's own), got {num_steps!r}")
     execution = {"ensemble": ensemble, "ensemble_decay": ensemble_decay, "inpaint": inpaint}
     dead, zero = tuple(dead), tuple(zero)
-    policy = _load(policy, noise)  # in the parent: a broken checkpoint fails here, once, with its own message
+    policy = _load(policy, noise, num_steps)  # in the parent: a broken checkpoint fails here, once, with its own message
     from moss_plugins.sim.recording import policy_env_kwargs
 
     env_kwargs = policy_env_kwargs(policy, modalities)
@@ -245,7 +263,7 @@ def evaluate(policy, task: str, episodes: int = 50, seed: int = EVAL_SEED, n_act
     ordered = [records[i] for i in range(episodes)]
     return summarize(task, ordered, seed=seed, n_action_steps=n_action_steps, dead=list(dead), zero=list(zero),
                      modalities=list(env_kwargs["modalities"]), ensemble=ensemble, ensemble_decay=ensemble_decay, inpaint=inpaint,
-                     noise=getattr(policy, "noise", None))
+                     noise=getattr(policy, "noise", None), num_steps=integration_steps(policy))
 
 
 def _record_first(policy, task, job, env_kwargs, rerun, execution) -> dict[str, Any]:
