@@ -108,7 +108,7 @@ def test_stream_init_expert_copies_the_loaded_action_member_into_each_stream_and
     copy = prepare(load_recipe(recipe, TINY + init_from + ['stream_init="expert"']), data).model
     action = copy.expert.members()[copy.expert.action_index].state_dict()  # the base run's trained weights
     assert all(torch.equal(v, paper.expert.members()[paper.expert.action_index].state_dict()[k]) for k, v in action.items())
-    copied = 0
+    copied = total = 0
     for m, stream in copy.streams.items():
         own, rnd = stream.member.state_dict(), paper.streams[m].member.state_dict()
         for name, t in own.items():
@@ -117,8 +117,9 @@ def test_stream_init_expert_copies_the_loaded_action_member_into_each_stream_and
                 copied += t.numel()
             else:  # the modality's own parts keep the seed's random initialisation
                 assert torch.equal(t, rnd[name]), (m, name)
-        assert any(not torch.equal(own[k], rnd[k]) for k in own)
-    assert copied > 0.8 * sum(p.numel() for p in copy.streams.parameters() if p.dim() > 1) / 2
+        assert any(not torch.equal(own[k], rnd[k]) for k in own)  # the copy is not the random start
+        total += sum(t.numel() for t in own.values())
+    assert copied > 0.9 * total  # the blocks: all but the modality's own input layers and positions
     # everything outside the stream members (expert, backbone, encoders, heads) is the paper run's
     members = {f"streams.{m}.member.{k}" for m, s_ in copy.streams.items() for k in s_.member.state_dict()}
     rnd = paper.state_dict()
