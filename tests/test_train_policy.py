@@ -112,8 +112,8 @@ def test_episode_noise_starts_every_replan_from_one_x0(run):
 
 
 def test_evaluation_num_steps_reaches_every_sample_call(run):
-    """evaluate(num_steps=) sets the policy's flow integration steps (recorded in the settings);
-    None keeps the expert's own (pi0: 10)."""
+    """evaluate(num_steps=) sets the policy's flow integration steps for every model.sample call;
+    None keeps the expert's own (pi0: 10).  The recorded setting: test_sim_cli's end-to-end test."""
     from moss_plugins.sim.evaluate import _load, integration_steps
 
     data, out = run

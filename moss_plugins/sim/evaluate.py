@@ -157,10 +157,9 @@ def _load(policy, noise: str | None = None, num_steps: int | None = None):
 def integration_steps(policy) -> int | None:
     """The flow integration steps a policy's calls use: its own ``num_steps``, else its
     expert's ``num_inference_steps`` (None for a stand-in without a model)."""
-    steps = getattr(policy, "num_steps", None)
-    if steps is None:
-        steps = getattr(getattr(getattr(getattr(policy, "model", None), "expert", None), "config", None),
-                        "num_inference_steps", None)
+    steps, model = getattr(policy, "num_steps", None), getattr(policy, "model", None)
+    if steps is None and model is not None:
+        steps = model.expert.config.num_inference_steps
     return steps
 
 
