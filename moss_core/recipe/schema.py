@@ -150,10 +150,11 @@ class Recipe:
             raise RecipeError(f"draw_seed must be >= 0, or -1 to draw from seed, got {self.draw_seed}")
         if self.stream_init not in STREAM_INITS:
             raise RecipeError(f"stream_init '{self.stream_init}' not in {', '.join(STREAM_INITS)}")
-        if self.stream_init == "expert" and (self.variant != "moss" or self.stream_width):
-            raise RecipeError("stream_init \"expert\" copies the action member into the decoupled streams at the "
-                              "expert's width; " + (f"variant '{self.variant}' has no decoupled streams"
-                                                    if self.variant != "moss" else "stream_width must stay 0"))
+        copy = "stream_init \"expert\" copies the action member into the decoupled streams at the expert's width"
+        if self.stream_init == "expert" and self.variant != "moss":
+            raise RecipeError(f"{copy}; variant '{self.variant}' has no decoupled streams")
+        if self.stream_init == "expert" and self.stream_width:
+            raise RecipeError(f"{copy}; stream_width must stay 0")
         if self.stream_width < 0:
             raise RecipeError(f"stream_width must be >= 0 (0 = the expert's width), got {self.stream_width}")
         if self.variant == "single_stream" and (self.silent_start or self.stream_width):
