@@ -117,3 +117,30 @@ def test_quick_settings_override_single_keys_of_a_section(tmp_path):
     assert all(v.seeds == (0,) for v in quick.variants)
     headline = {v.name: v for v in full.variants}
     assert headline["base"].seeds == (0, 1, 2) and headline["moss_tactile_torque"].seeds == (0, 1, 2)
+
+
+def test_collect_section_names_unknown_keys_and_passes_quiet_at_object_to_every_task(tmp_path, monkeypatch):
+    """[collect] quiet_at_object reaches collect() for each task; a misspelt key, a non-bool, or a task
+    whose expert has no grasp is refused when the config loads, before anything is collected."""
+    import moss_plugins.sim.collect as collect_module
+    from moss_plugins.sim.experiment.runner import ExperimentError, collect_job, load_experiment
+
+    text = open("recipes/sim_fragile.toml").read()
+    with_key = lambda line: text.replace("seed = 0\n", f"seed = 0\n{line}\n", 1)  # noqa: E731  into [collect]
+    for name, config, match in (
+            ("typo", with_key("quiet_at_objet = true"), r"\[collect\]: unknown key\(s\) \['quiet_at_objet'\]"),
+            ("str", with_key('quiet_at_object = "yes"'), "must be true or false"),
+            ("sort", with_key("quiet_at_object = true").replace('tasks = ["FragileGrasp"]', 'tasks = ["FragileGrasp", "SortByWeight"]'),
+             "quiet_at_object exists for FragileGrasp, SoftGrasp, not SortByWeight")):
+        bad = tmp_path / f"{name}.toml"
+        bad.write_text(config)
+        with pytest.raises(ExperimentError, match=match):
+            load_experiment(bad, tmp_path / f"out_{name}")
+    quiet = tmp_path / "quiet.toml"
+    quiet.write_text(with_key("quiet_at_object = true"))
+    assert load_experiment(quiet, tmp_path / "out_quiet").config["collect"]["quiet_at_object"] is True
+
+    seen = []
+    monkeypatch.setattr(collect_module, "collect", lambda task, episodes, out, **kw: seen.append((task, kw)) or {"task": task})
+    collect_job(["FragileGrasp", "SoftGrasp"], 2, 5, str(tmp_path / "data"), quiet_at_object=True)
+    assert [(t, kw["seed"], kw["quiet_at_object"]) for t, kw in seen] == [("FragileGrasp", 5, True), ("SoftGrasp", 10_005, True)]

@@ -46,6 +46,8 @@ def test_collect_writes_a_readable_dataset(tmp_path):
     [
         (["collect", "--task", "SortByWieght", "--episodes", "1", "--out", "x"], "did you mean 'SortByWeight'"),
         (["collect", "--task", "BoardWipe", "--episodes", "0", "--out", "x"], "--episodes must be a positive int"),
+        (["collect", "--task", "BoardWipe", "--episodes", "1", "--out", "x", "--quiet-at-object"],
+         "--quiet-at-object/--noisy-at-object exist for FragileGrasp, SoftGrasp, not 'BoardWipe'"),
         (["eval", "nowhere", "--task", "BoardWipe"], "checkpoint nowhere does not exist"),
         (["eval", ".", "--task", "Wipe", "--episodes", "2"], "known tasks"),
         (["eval", ".", "--task", "BoardWipe", "--episodes", "-1"], "--episodes must be a positive int"),

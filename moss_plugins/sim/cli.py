@@ -53,6 +53,9 @@ def register(app: typer.Typer) -> None:
         action_noise: Optional[float] = typer.Option(None, "--action-noise", help="std of the noise on the executed "
                                            "translation (action units); the stored action is the expert's correction; "
                                            "default: the task's (0.1 SortByWeight, FragileGrasp, SoftGrasp; 0 BoardWipe)"),
+        quiet_at_object: Optional[bool] = typer.Option(None, "--quiet-at-object/--noisy-at-object",
+                                                       help="grasp tasks: pause that noise while the expert descends to "
+                                                       "the object and closes on it (default: the task's; SoftGrasp quiet)"),
         verbose: bool = typer.Option(False, "--verbose", help="show robosuite's own log lines (controller, macros)"),
     ) -> None:
         """Record scripted-expert demonstrations as a LeRobot v3 dataset."""
@@ -62,6 +65,10 @@ def register(app: typer.Typer) -> None:
             fail(f"--episodes must be a positive int, got {episodes}")
         if action_noise is not None and action_noise < 0:
             fail(f"--action-noise must be >= 0, got {action_noise}")
+        from moss_plugins.sim.demonstrators import grasp_tasks
+
+        if quiet_at_object is not None and task not in grasp_tasks():
+            fail(f"--quiet-at-object/--noisy-at-object exist for {', '.join(grasp_tasks())}, not '{task}'")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:
@@ -78,7 +85,8 @@ def register(app: typer.Typer) -> None:
 
             with handled():
                 res = collect(task, episodes, out, seed=seed, append=append, render=render, modalities=modality,
-                              keep_failures=keep_failures, on_episode=tick, action_noise=action_noise)
+                              keep_failures=keep_failures, on_episode=tick, action_noise=action_noise,
+                              quiet_at_object=quiet_at_object)
         typer.echo(f"wrote {res['written']} episodes to {res['path']} (expert success {res['successes']}/"
                    f"{res['attempts']}, failures {res['failures'] or '{}'}, next seed {res['next_seed']})")
         if res["written"] < episodes:

@@ -44,21 +44,26 @@ def dataset_features(env: MossSimEnv) -> dict[str, dict[str, Any]]:
 
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bool = False, render: bool = False,
             modalities: Sequence[str] = (), keep_failures: bool = False,
-            on_episode: Callable[[int, dict], None] | None = None, action_noise: float | None = None) -> dict[str, Any]:
+            on_episode: Callable[[int, dict], None] | None = None, action_noise: float | None = None,
+            quiet_at_object: bool | None = None) -> dict[str, Any]:
     """Write ``episodes`` expert episodes to ``out`` -> {"written", "attempts", "successes", "path", ...}.
 
     ``action_noise`` > 0: noise-injected demonstrations (demonstrators.run_expert): the executed
     translation is perturbed, the stored action is the expert's corrective one; None: the task's
-    ``demo_action_noise`` (0.1 on SortByWeight, FragileGrasp and SoftGrasp, 0 on BoardWipe)."""
+    ``demo_action_noise`` (0.1 on SortByWeight, FragileGrasp and SoftGrasp, 0 on BoardWipe).
+    ``quiet_at_object`` (the grasp tasks): no such noise while the expert descends to the object
+    and closes on it; None: the task's own (FragileGrasp noisy, SoftGrasp quiet)."""
     from moss_core.data.lerobot import LeRobotWriter
 
-    from moss_plugins.sim.demonstrators import run_expert
+    from moss_plugins.sim.demonstrators import grasp_tasks, run_expert
 
     if action_noise is None:
         action_noise = make_task(task).demo_action_noise  # unknown task -> KeyError listing the known ones
     make_task(task)
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes}")
+    if quiet_at_object is not None and task not in grasp_tasks():
+        raise ValueError(f"quiet_at_object exists for {', '.join(grasp_tasks())}, not '{task}'")
     env = MossSimEnv(task, modalities=modalities, render=render)
     writer = LeRobotWriter.create(out, fps=env.fps, robot_type=EMBODIMENT, features=dataset_features(env),
                                   append=append)
@@ -72,7 +77,7 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
             def keep(obs, action):
                 frames.append({**obs, "action": np.asarray(action, dtype=np.float32)})
 
-            info = run_expert(env, seed=s, on_frame=keep, action_noise=action_noise)
+            info = run_expert(env, seed=s, on_frame=keep, action_noise=action_noise, quiet_at_object=quiet_at_object)
             attempts += 1
             successes += info["success"]
             if not info["success"]:
@@ -90,4 +95,4 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
             s += 1
     env.close()
     return {"task": task, "path": str(out), "written": written, "attempts": attempts, "successes": successes,
-            "failures": failures, "next_seed": s}
+            "failures": failures, "next_seed": s, "action_noise": action_noise, "quiet_at_object": quiet_at_object}

@@ -184,7 +184,7 @@ class FragileExpert(WaypointExpert):
     LIFT_ON_HOLD = False  # end the grasp waypoint once the grip command is HOLD, not after CLOSE_WAIT
 
     def __init__(self, env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
-                 decide_every: int = 1):
+                 decide_every: int = 1, quiet_at_object: bool | None = None):
         if reactive is not None and reactive not in CONTACT_SIGNALS:
             raise ValueError(f"reactive must be one of {sorted(CONTACT_SIGNALS)} or None, got '{reactive}'")
         if reactive is not None and blind:
@@ -195,6 +195,8 @@ class FragileExpert(WaypointExpert):
             raise ValueError(f"decide_every={decide_every} needs reactive='proprio' or 'tactile'")
         super().__init__(env, blind=blind, seed=seed)
         self.reactive, self.decide_every = reactive, int(decide_every)
+        if quiet_at_object is not None:  # this expert's demonstrations only; the class keeps the task's default
+            self.QUIET_AT_THE_OBJECT = bool(quiet_at_object)
 
     def reset(self) -> None:
         super().reset()
@@ -306,16 +308,24 @@ EXPERTS = {"SortByWeight": SortExpert, "FragileGrasp": FragileExpert, "BoardWipe
            "SoftGrasp": SoftGraspExpert}
 
 
+def grasp_tasks() -> list[str]:
+    """The tasks whose expert is a FragileExpert: the ones with probes and ``quiet_at_object``."""
+    return sorted(t for t, c in EXPERTS.items() if issubclass(c, FragileExpert))
+
+
 def make_expert(env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
-                decide_every: int = 1) -> WaypointExpert:
-    """The task's expert; ``reactive``/``decide_every`` pick an observability probe (FragileExpert)."""
+                decide_every: int = 1, quiet_at_object: bool | None = None) -> WaypointExpert:
+    """The task's expert; ``reactive``/``decide_every`` pick an observability probe (FragileExpert);
+    ``quiet_at_object`` (FragileExpert) overrides whether DART noise pauses while the expert descends
+    to the object and closes on it (None: the task's own, FragileGrasp False, SoftGrasp True)."""
     cls = EXPERTS[env.task_name]
-    if reactive is None and decide_every == 1:
+    if reactive is None and decide_every == 1 and quiet_at_object is None:
         return cls(env, blind=blind, seed=seed)
     if not issubclass(cls, FragileExpert):
-        probed = sorted(t for t, c in EXPERTS.items() if issubclass(c, FragileExpert))
-        raise ValueError(f"observability probes (reactive=) exist for {', '.join(probed)}, not '{env.task_name}'")
-    return cls(env, blind=blind, seed=seed, reactive=reactive, decide_every=decide_every)
+        what = "quiet_at_object" if quiet_at_object is not None else "observability probes (reactive=)"
+        raise ValueError(f"{what} exist for {', '.join(grasp_tasks())}, not '{env.task_name}'")
+    return cls(env, blind=blind, seed=seed, reactive=reactive, decide_every=decide_every,
+               quiet_at_object=quiet_at_object)
 
 
 def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:
@@ -327,17 +337,19 @@ def perturb(action: np.ndarray, rng: np.random.Generator, scale: float) -> np.nd
 
 
 def run_expert(env: MossSimEnv, seed: int, blind: bool = False, on_frame=None, action_noise: float = 0.0,
-               reactive: str | None = None, decide_every: int = 1) -> dict:
+               reactive: str | None = None, decide_every: int = 1, quiet_at_object: bool | None = None) -> dict:
     """One episode; ``on_frame(obs, action)`` sees every frame with the expert's action.  Returns
     the final info + steps.  ``reactive``/``decide_every``: an observability probe (make_expert).
 
     ``action_noise`` > 0 executes a perturbed action (``perturb``) while ``on_frame`` still gets
     the expert's own action for the state the perturbation led to: the corrective label that
-    teaches an imitator to recover from its own drift; not while a ``quiet`` waypoint runs."""
+    teaches an imitator to recover from its own drift; not while a ``quiet`` waypoint runs
+    (``quiet_at_object``: see make_expert)."""
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0 (std in action units), got {action_noise}")
     obs, info = env.reset(seed=seed)
-    expert = make_expert(env, blind=blind, seed=[seed, 7919], reactive=reactive, decide_every=decide_every)  # own rng stream
+    expert = make_expert(env, blind=blind, seed=[seed, 7919], reactive=reactive, decide_every=decide_every,
+                         quiet_at_object=quiet_at_object)  # own rng stream
     expert.reset()
     noise_rng = np.random.default_rng([seed, 104729])
     for t in range(env.horizon):

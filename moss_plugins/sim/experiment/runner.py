@@ -44,6 +44,7 @@ KNOWN_TOP = {"name", "description", "tasks", "workers", "collect", "budget", "pr
 VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions", "one_stage", "future_prediction",
                 "modality_dropout", "shared_tau", "lambda_phy", "silent_start", "stream_width",
                 "stage1_action_loss", "draw_seed", "stream_init"}
+COLLECT_KEYS = {"episodes", "seed", "quiet_at_object"}
 BUDGET_KEYS = {"pilots", "validation_episodes", "validation_every", "validation_frames", "window", "min_improvement",
                "pretrain_max_steps", "stage1_max_steps", "stage2_max_steps"}
 EXPLICIT_STEPS = (("pretrain", "steps"), ("finetune", "stage1_steps"), ("finetune", "stage2_steps"))
@@ -106,6 +107,10 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
                 cfg.setdefault(key, {}).update(value)
             else:
                 cfg[key] = value
+    unknown = set(cfg.get("collect", {})) - COLLECT_KEYS
+    if unknown:
+        raise ExperimentError(f"[collect]: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(COLLECT_KEYS))}")
+    _check_quiet_at_object(cfg)
     variants, every = [], {}
     for raw in cfg.get("variants", []):
         unknown = set(raw) - VARIANT_KEYS
@@ -182,8 +187,23 @@ def _worker_init() -> None:
     ROBOSUITE_DEFAULT_LOGGER.setLevel(logging.ERROR)
 
 
-def collect_job(tasks: list[str], episodes: int, seed: int, out: str) -> dict[str, Any]:
-    """All tasks into one dataset (appending task after task); skipped tasks already there."""
+def _check_quiet_at_object(cfg: dict[str, Any]) -> None:
+    """[collect] quiet_at_object: a bool, and only with tasks whose expert has it (the grasp tasks)."""
+    quiet = cfg.get("collect", {}).get("quiet_at_object")
+    if quiet is None:
+        return
+    if not isinstance(quiet, bool):
+        raise ExperimentError(f"[collect] quiet_at_object must be true or false, got {quiet!r}")
+    from moss_plugins.sim.demonstrators import grasp_tasks
+
+    others = [t for t in cfg.get("tasks", []) if t not in grasp_tasks()]
+    if others:
+        raise ExperimentError(f"[collect] quiet_at_object exists for {', '.join(grasp_tasks())}, not {', '.join(others)}")
+
+
+def collect_job(tasks: list[str], episodes: int, seed: int, out: str, quiet_at_object: bool | None = None) -> dict[str, Any]:
+    """All tasks into one dataset (appending task after task); skipped tasks already there.
+    ``quiet_at_object``: collect.collect's, for every task."""
     from moss_plugins.sim.collect import collect
 
     summary = {}
@@ -193,7 +213,8 @@ def collect_job(tasks: list[str], episodes: int, seed: int, out: str) -> dict[st
         if task in done:
             summary[task] = done[task]
             continue
-        result = collect(task, episodes, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists())
+        result = collect(task, episodes, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists(),
+                         quiet_at_object=quiet_at_object)
         done[task] = summary[task] = result
         atomic_write_text(done_file, json.dumps(done, indent=2, default=str))
     return summary
@@ -461,7 +482,7 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     collected = Path(str(data) + ".tasks.json")  # written by collect_job after each task
     done = set(json.loads(collected.read_text())) if collected.exists() else set()
     jobs = [] if done >= set(exp.tasks) else [
-        ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data)))]
+        ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data), c.get("quiet_at_object")))]
     phase("collect", lambda: pool.run(jobs, "collect", tick))
 
     if "budget" in cfg:
