@@ -65,10 +65,11 @@ def register(app: typer.Typer) -> None:
             fail(f"--episodes must be a positive int, got {episodes}")
         if action_noise is not None and action_noise < 0:
             fail(f"--action-noise must be >= 0, got {action_noise}")
-        from moss_plugins.sim.demonstrators import grasp_tasks
+        if quiet_at_object is not None:  # before the progress bar, in the flag's own words
+            from moss_plugins.sim.demonstrators import refuse_unless_grasp_task
 
-        if quiet_at_object is not None and task not in grasp_tasks():
-            fail(f"--quiet-at-object/--noisy-at-object exist for {', '.join(grasp_tasks())}, not '{task}'")
+            with handled():
+                refuse_unless_grasp_task(task, "--quiet-at-object/--noisy-at-object exist")
         from moss_plugins.sim.collect import collect
 
         with _progress() as bar:

@@ -55,15 +55,15 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, append: bo
     and closes on it; None: the task's own (FragileGrasp noisy, SoftGrasp quiet)."""
     from moss_core.data.lerobot import LeRobotWriter
 
-    from moss_plugins.sim.demonstrators import grasp_tasks, run_expert
+    from moss_plugins.sim.demonstrators import refuse_unless_grasp_task, run_expert
 
     if action_noise is None:
         action_noise = make_task(task).demo_action_noise  # unknown task -> KeyError listing the known ones
     make_task(task)
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive int, got {episodes}")
-    if quiet_at_object is not None and task not in grasp_tasks():
-        raise ValueError(f"quiet_at_object exists for {', '.join(grasp_tasks())}, not '{task}'")
+    if quiet_at_object is not None:
+        refuse_unless_grasp_task(task, "quiet_at_object exists")
     env = MossSimEnv(task, modalities=modalities, render=render)
     writer = LeRobotWriter.create(out, fps=env.fps, robot_type=EMBODIMENT, features=dataset_features(env),
                                   append=append)

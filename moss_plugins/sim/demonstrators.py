@@ -313,6 +313,13 @@ def grasp_tasks() -> list[str]:
     return sorted(t for t, c in EXPERTS.items() if issubclass(c, FragileExpert))
 
 
+def refuse_unless_grasp_task(task: str, what: str) -> None:
+    """ValueError "<what> for <the grasp tasks>, not '<task>'" unless ``task`` is one of them;
+    ``what`` names the option with its verb ("quiet_at_object exists")."""
+    if task not in grasp_tasks():
+        raise ValueError(f"{what} for {', '.join(grasp_tasks())}, not '{task}'")
+
+
 def make_expert(env: MossSimEnv, blind: bool = False, seed=None, reactive: str | None = None,
                 decide_every: int = 1, quiet_at_object: bool | None = None) -> WaypointExpert:
     """The task's expert; ``reactive``/``decide_every`` pick an observability probe (FragileExpert);
@@ -321,9 +328,8 @@ def make_expert(env: MossSimEnv, blind: bool = False, seed=None, reactive: str |
     cls = EXPERTS[env.task_name]
     if reactive is None and decide_every == 1 and quiet_at_object is None:
         return cls(env, blind=blind, seed=seed)
-    if not issubclass(cls, FragileExpert):
-        what = "quiet_at_object" if quiet_at_object is not None else "observability probes (reactive=)"
-        raise ValueError(f"{what} exist for {', '.join(grasp_tasks())}, not '{env.task_name}'")
+    refuse_unless_grasp_task(env.task_name, "quiet_at_object exists" if quiet_at_object is not None
+                             else "observability probes (reactive=) exist")
     return cls(env, blind=blind, seed=seed, reactive=reactive, decide_every=decide_every,
                quiet_at_object=quiet_at_object)
 
