@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 
 import numpy as np
 import pyarrow as pa
@@ -16,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import moss_core.io as mio
-from moss_core.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from moss_core.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter, StatsIgnoredWarning
 
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": [3], "names": None},
@@ -74,10 +75,12 @@ def test_a_kill_at_every_commit_point_keeps_the_committed_dataset(tmp_path, monk
     n_points = count_replaces(probe, monkeypatch)
     assert n_points >= 5  # data file, episodes, tasks, stats, info
     real = os.replace
+    stats_ahead = []
     for k in range(n_points):
         root = tmp_path / f"kill-{k}"
         write(root, [2, 2], seed=1, append=False).close()
         ref = snapshot(root)
+        committed_stats = (root / "meta/stats.json").read_bytes()
         calls = [0]
 
         def replace(a, b, k=k, calls=calls):
@@ -92,13 +95,20 @@ def test_a_kill_at_every_commit_point_keeps_the_committed_dataset(tmp_path, monk
             w.close()
         monkeypatch.setattr(mio.os, "replace", real)
         w.release()  # the OS drops the dead process's lock
-        assert_same(root, ref)  # exactly the previously committed episodes, frames and stats
-        write(root, [1], seed=3).close()  # the next append works and sees only committed data
+        ahead = (root / "meta/stats.json").read_bytes() != committed_stats
+        stats_ahead.append(ahead)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            assert_same(root, ref)  # exactly the previously committed episodes, frames and stats
+            write(root, [1], seed=3).close()  # the next append works and sees only committed data
+        # a kill between the stats.json and info.json renames, and only there, says the stats were rebuilt
+        assert len([w for w in seen if w.category is StatsIgnoredWarning]) == (2 if ahead else 0), k
         ds = LeRobotDataset(root)
         assert len(ds.episodes) == len(ref[0].episodes) + 1 and ds.num_frames == ref[0].num_frames + 1
         assert [e["episode_index"] for e in ds.episodes] == list(range(len(ds.episodes)))
         np.testing.assert_allclose(ds.stats["action"]["count"], [ds.num_frames])
         assert not [p for p in root.rglob(".*.tmp")]
+    assert sum(stats_ahead) == 1  # one kill point lies between the two renames
 
 
 def test_a_second_writer_is_refused_and_the_first_commits(tmp_path):
@@ -168,7 +178,19 @@ def test_stats_ahead_of_info_are_not_trusted(tmp_path):
     stats = json.loads((tmp_path / "meta/stats.json").read_text())
     stats["action"]["mean"] = [1e6, 1e6]
     (tmp_path / "meta/stats.json").write_text(json.dumps(stats))
-    assert_same(tmp_path, ref)
+    with pytest.warns(StatsIgnoredWarning, match=r"meta/stats.json is not the one meta/info.json committed") as seen:
+        assert_same(tmp_path, ref)
+    assert "moss_stats_sha256" in str(seen[0].message) and "appending" not in str(seen[0].message)
+    # the writer says the same, and that its next commit overwrites the file
+    with pytest.warns(StatsIgnoredWarning, match="appending will overwrite it"):
+        LeRobotWriter.create(tmp_path, fps=10, robot_type="sim", features=FEATURES, append=True).close()
+
+
+def test_a_committed_stats_json_reads_without_a_warning(tmp_path):
+    write(tmp_path, [2], seed=0, append=False).close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", StatsIgnoredWarning)
+        LeRobotDataset(tmp_path)
 
 
 def test_a_full_disk_while_writing_names_the_file_and_keeps_the_dataset(tmp_path, monkeypatch):

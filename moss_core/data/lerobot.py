@@ -45,6 +45,7 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -81,6 +82,10 @@ NUMERIC_DTYPES = ("float16", "float32", "float64", "int8", "int16", "int32", "in
 VISUAL_DTYPES = ("image", "video")
 LOCK_FILE = ".moss-writer.lock"
 STATS_DIGEST = "moss_stats_sha256"  # info.json key: digest of the meta/stats.json it commits
+
+
+class StatsIgnoredWarning(UserWarning):
+    """meta/stats.json is not the one meta/info.json committed, so it is ignored and rebuilt."""
 
 
 def _json_bytes(obj: Any) -> bytes:
@@ -268,7 +273,7 @@ class LeRobotWriter:
         if (root / "meta/tasks.parquet").exists():
             t = read_parquet(root / "meta/tasks.parquet", root).to_pydict()
             self._tasks = dict(zip(t["task"], (int(i) for i in t["task_index"])))
-        stats = _committed_stats(root, info, committed or [], self.features)
+        stats = _committed_stats(root, info, committed or [], self.features, appending=True)
         self._stats = {k: RunningStats.from_json(v) for k, v in stats.items() if k in self.features}
         self._file_index = self._next_file_index()
         self._data_path = root / DATA_PATH.format(chunk_index=self._file_index // CHUNKS_SIZE,
@@ -540,8 +545,9 @@ def _stats_digest_ok(root: Path, info: Mapping[str, Any]) -> bool:
 
 
 def _committed_stats(root: Path, info: Mapping[str, Any], rows: list[dict[str, Any]],
-                     features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """meta/stats.json if info.json committed it, else the committed episodes' stats merged."""
+                     features: Mapping[str, Mapping[str, Any]], appending: bool = False) -> dict[str, dict[str, Any]]:
+    """meta/stats.json if info.json committed it, else the committed episodes' stats merged, with
+    a StatsIgnoredWarning naming the file (``appending``: the writer's, which will overwrite it)."""
     path = root / "meta/stats.json"
     if _stats_digest_ok(root, info):
         if not path.exists():
@@ -554,6 +560,11 @@ def _committed_stats(root: Path, info: Mapping[str, Any], rows: list[dict[str, A
     if stats is None:
         raise DatasetError(f"{root}: meta/stats.json is not the one meta/info.json committed, and the episodes "
                            "carry no stats to rebuild it from")
+    # after a kill between the two renames this is right; after an edit by hand it would hide the edit
+    warnings.warn(f"{path} is not the one meta/info.json committed by its sha256: a write stopped "
+                  "between the two, or the file was edited. It is ignored and the stats are rebuilt from the "
+                  f"committed episodes{'; appending will overwrite it' if appending else ''}. To use an edited "
+                  f"stats.json, write its sha256 into info.json's '{STATS_DIGEST}'.", StatsIgnoredWarning, stacklevel=3)
     return stats
 
 
