@@ -17,6 +17,7 @@ from moss_plugins.sim.experiment.runner import (
     ExperimentError,
     finetune_overrides,
     load_experiment,
+    pretrain_overrides,
     training_steps,
 )
 
@@ -146,6 +147,37 @@ def test_new_stream_options_are_variant_keys_and_reach_the_runs(tmp_path):
     for name in ("base", "moss_tactile_torque", "pi0_base", "pi0_moss_tactile_torque"):
         assert len(rows[name].seeds) == 3, name  # headline rows: 3 training seeds on both experts
     assert exp.config["eval"]["episodes"] >= 50
+
+
+def test_expert_overrides_reach_pretraining_and_every_fine_tune_and_bad_ones_are_refused_at_load(tmp_path):
+    """[experts.X] overrides (a wider expert, say) are set on the pretraining and on every fine-tune
+    of that expert, so init_from loads into the same model; a typo, a key the phases set, or a value
+    the recipe refuses is an error when the config loads."""
+    from moss_core.recipe.schema import load_recipe
+
+    text = open("recipes/sim_two_tasks.toml").read()
+    wide = 'recipe = "sim_gr00t_small"\noverrides = {expert_overrides = {cond_dim = 128, vl_heads = 4}, backbone_kwargs = {hidden = 256}}'
+    good = tmp_path / "wide.toml"
+    good.write_text(text.replace('recipe = "sim_gr00t_small"', wide))
+    exp = load_experiment(good, tmp_path / "out")
+    v = exp.variants[0]
+    for over in (pretrain_overrides(exp.config, "gr00t_n15", 30),
+                 finetune_overrides(exp.config, v, 1, tmp_path / "init", 10, 20)):
+        recipe = load_recipe("sim_gr00t_small", dict(over))
+        assert recipe.expert_overrides == {"cond_dim": 128, "vl_heads": 4} and recipe.backbone_kwargs == {"hidden": 256}
+    assert load_recipe("sim_gr00t_small", dict(pretrain_overrides(exp.config, "gr00t_n15", 30))).variant == "base"
+    # without overrides the runs are what they were (and budget.json files chosen then still match)
+    plain = load_experiment("recipes/sim_two_tasks.toml", tmp_path / "plain")
+    assert "expert_overrides" not in pretrain_overrides(plain.config, "gr00t_n15", 30)
+    for name, replacement, match in (
+            ("typo", 'recipe = "sim_gr00t_small"\noverides = {}', r"\[experts.gr00t_n15\]: unknown key\(s\) \['overides'\]"),
+            ("phase", 'recipe = "sim_gr00t_small"\noverrides = {seed = 3}', "overrides set seed, which the experiment sets"),
+            ("recipe", 'recipe = "sim_gr00t_small"\noverrides = {batch_sise = 8}', r"\[experts.gr00t_n15\]: .*batch_sise"),
+            ("norecipe", 'overrides = {}', "needs recipe =")):
+        bad = tmp_path / f"{name}.toml"
+        bad.write_text(text.replace('recipe = "sim_gr00t_small"', replacement))
+        with pytest.raises(ExperimentError, match=match):
+            load_experiment(bad, tmp_path / f"out_{name}")
 
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"

@@ -17,6 +17,12 @@ the budget phase chooses pretraining and stage 1 / stage 2 steps per expert from
 validation curves and writes OUT/budget.json, and the later phases read it (they refuse to
 start without it).  Without ``[budget]`` the config fixes the steps explicitly
 (``[pretrain] steps``, ``[finetune] stage1_steps`` / ``stage2_steps``).
+
+Experts: ``[experts.NAME] recipe = "sim_gr00t_small"`` names the training recipe of every run of
+that expert; ``overrides = {expert_overrides = {cond_dim = 128, ...}}`` (recipe keys) are applied to
+all of them, pretraining and fine-tunes alike, so the fine-tunes load the pretrained weights into the
+same model.  Keys the experiment sets per phase (variant, modalities, seed, steps, init_from, the
+validation split) are refused there; a variant's own keys still win on its fine-tunes.
 """
 
 from __future__ import annotations
@@ -45,6 +51,10 @@ VARIANT_KEYS = {"name", "expert", "variant", "modalities", "seeds", "conditions"
                 "modality_dropout", "shared_tau", "lambda_phy", "silent_start", "stream_width",
                 "stage1_action_loss", "draw_seed", "stream_init"}
 COLLECT_KEYS = {"episodes", "seed", "quiet_at_object"}
+EXPERT_KEYS = {"recipe", "overrides"}
+# recipe keys the experiment sets itself for each phase: [experts.X] overrides may not set them
+PHASE_KEYS = {"variant", "modalities", "seed", "stage1.steps", "stage2.steps", "stage2.lr", "init_from",
+              "validation_episodes", "validation_every", "validation_frames"}
 BUDGET_KEYS = {"pilots", "validation_episodes", "validation_every", "validation_frames", "window", "min_improvement",
                "pretrain_max_steps", "stage1_max_steps", "stage2_max_steps"}
 EXPLICIT_STEPS = (("pretrain", "steps"), ("finetune", "stage1_steps"), ("finetune", "stage2_steps"))
@@ -111,6 +121,8 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
     if unknown:
         raise ExperimentError(f"[collect]: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(COLLECT_KEYS))}")
     _check_quiet_at_object(cfg)
+    for name, table in cfg.get("experts", {}).items():
+        _check_expert(name, table)
     variants, every = [], {}
     for raw in cfg.get("variants", []):
         unknown = set(raw) - VARIANT_KEYS
@@ -201,6 +213,35 @@ def _check_quiet_at_object(cfg: dict[str, Any]) -> None:
         raise ExperimentError(f"[collect] quiet_at_object exists for {', '.join(grasp_tasks())}, not {', '.join(others)}")
 
 
+def _check_expert(name: str, table: Any) -> None:
+    """[experts.NAME]: a recipe, and optional overrides that every training run of it applies
+    (pretraining and fine-tunes alike, so they agree on the model), checked against the recipe now."""
+    from moss_core.recipe import load_recipe
+    from moss_core.recipe.schema import RecipeError
+
+    if not isinstance(table, dict) or "recipe" not in table:
+        raise ExperimentError(f"[experts.{name}] needs recipe = \"<recipe name or TOML path>\"")
+    unknown = set(table) - EXPERT_KEYS
+    if unknown:
+        raise ExperimentError(f"[experts.{name}]: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(EXPERT_KEYS))}")
+    overrides = table.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise ExperimentError(f"[experts.{name}] overrides must be a table of recipe keys, got {overrides!r}")
+    clash = sorted(set(overrides) & PHASE_KEYS)
+    if clash:
+        raise ExperimentError(f"[experts.{name}] overrides set {', '.join(clash)}, which the experiment sets per phase "
+                              "([pretrain], [finetune], the variants)")
+    try:
+        load_recipe(table["recipe"], overrides)
+    except RecipeError as exc:
+        raise ExperimentError(f"[experts.{name}]: {exc}") from None
+
+
+def expert_overrides(cfg: dict[str, Any], expert: str) -> dict[str, Any]:
+    """[experts.NAME] overrides: what every training run of that expert sets ({} without)."""
+    return dict(cfg["experts"][expert].get("overrides", {}))
+
+
 def collect_job(tasks: list[str], episodes: int, seed: int, out: str, quiet_at_object: bool | None = None) -> dict[str, Any]:
     """All tasks into one dataset (appending task after task); skipped tasks already there.
     ``quiet_at_object``: collect.collect's, for every task."""
@@ -284,13 +325,14 @@ def validation_overrides(cfg: dict[str, Any]) -> dict[str, Any]:
             "validation_frames": int(b["validation_frames"])}
 
 
-def pretrain_overrides(cfg: dict[str, Any], steps: int) -> dict[str, Any]:
-    return {"variant": "base", "modalities": [], "stage2.steps": int(steps),
+def pretrain_overrides(cfg: dict[str, Any], expert: str, steps: int) -> dict[str, Any]:
+    return {**expert_overrides(cfg, expert), "variant": "base", "modalities": [], "stage2.steps": int(steps),
             "stage2.lr": float(cfg.get("pretrain", {}).get("lr", 1e-3)), "seed": 0, **validation_overrides(cfg)}
 
 
 def finetune_overrides(cfg: dict[str, Any], v: Variant, seed: int, init: Path, stage1: int, stage2: int) -> dict[str, Any]:
-    return {"variant": v.variant, "modalities": list(v.modalities), "seed": seed, "stage1.steps": int(stage1),
+    return {**expert_overrides(cfg, v.expert), "variant": v.variant, "modalities": list(v.modalities), "seed": seed,
+            "stage1.steps": int(stage1),
             "stage2.steps": int(stage2), "init_from": str(init), **validation_overrides(cfg), **v.overrides}
 
 
@@ -300,7 +342,10 @@ def _budget_config(cfg: dict[str, Any]) -> dict[str, Any]:
 
     return {"rule": RULE, "budget": cfg["budget"], "tasks": cfg["tasks"], "collect": cfg["collect"],
             "pretrain_lr": float(cfg.get("pretrain", {}).get("lr", 1e-3)),
-            "experts": {e: cfg["experts"][e]["recipe"] for e in sorted(cfg["experts"])}}
+            # an expert without overrides as before, so budget.json files chosen then still match
+            "experts": {e: cfg["experts"][e]["recipe"] if not expert_overrides(cfg, e)
+                        else {"recipe": cfg["experts"][e]["recipe"], "overrides": expert_overrides(cfg, e)}
+                        for e in sorted(cfg["experts"])}}
 
 
 def read_budget(exp: Experiment) -> dict[str, Any] | None:
@@ -354,7 +399,7 @@ def run_budget(exp: Experiment, data: Path, pool: JobPool, tick: Callable[[], No
     failed = []
     for what, jobs in (
         ("budget: pretrain pilots", [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(pre[e]),
-                                      pretrain_overrides(cfg, b["pretrain_max_steps"]))) for e in experts]),
+                                      pretrain_overrides(cfg, e, b["pretrain_max_steps"]))) for e in experts]),
         ("budget: fine-tune pilots", [(v.name, train_job, (cfg["experts"][v.expert]["recipe"], str(data),
                                        str(root / v.name), finetune_overrides(
                                            cfg, v, v.seeds[0], pre[v.expert] / "final", b["stage1_max_steps"],
@@ -494,7 +539,7 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     console.rule("pretrain base policies")
     phase("pretrain", lambda: pool.run(
         [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
-          pretrain_overrides(cfg, steps[e]["pretrain"])))
+          pretrain_overrides(cfg, e, steps[e]["pretrain"])))
          for e in experts], "pretrain", tick))
 
     jobs = []
