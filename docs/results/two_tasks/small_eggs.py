@@ -1,0 +1,55 @@
+"""Post-hoc, after sim_two_tasks: where FragileGrasp's multi-task bases lose to the single-task one,
+by egg size, and among the touched eggs by the offset along the pads and the grip target
+(docs/simulation.md, round 9).  Reads pose.py's JSONs and the experiments' evaluation JSONs.
+
+    python docs/results/two_tasks/small_eggs.py
+
+Not pre-registered: it was written after the two-task result, to look, not to decide."""
+
+import json
+from collections import Counter
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE.parent
+GROUPS = {  # label -> (pose.py outputs, evaluation folders); the FragileGrasp bases of each run
+    "FragileGrasp alone (sim_fragile)": (["fragile_single/pose_bases.json"], ["fragile_single/evaluations"]),
+    "three tasks, decisive recipe on all 120 (three_norm/first_run)": (["three_norm/first_run/pose_bases.json"],
+                                                                       ["three_norm/first_run/evaluations"]),
+    "three tasks, 3x pretraining (sim_three_long)": (["three_long/pose_bases.json"], ["three_long/evaluations"]),
+    "three tasks, FragileGrasp's offset statistics (sim_three_norm)": (["three_norm/pose_bases.json"],
+                                                                       ["three_norm/evaluations"]),
+    "two tasks (sim_two_tasks)": (["two_tasks/pose_bases.json"], ["two_tasks/evaluations"]),
+}
+
+
+def episodes(paths):
+    return [e for p in paths for eps in json.loads((RESULTS / p).read_text()).values() for e in eps]
+
+
+def held(rows):
+    return f"{sum(r['success'] for r in rows)}/{len(rows)}"
+
+
+print("100 evaluation episodes per base and seed (seeds 400000+), three bases per run: held small / large eggs")
+for label, (_, folders) in GROUPS.items():
+    rows = [e for f in folders for p in sorted((RESULTS / f).glob("base__s*__FragileGrasp.json"))
+            for e in json.loads(p.read_text())["per_episode"]]
+    small = [r for r in rows if not r["hidden"]["large"]]
+    large = [r for r in rows if r["hidden"]["large"]]
+    fails = Counter(r["failure"] for r in small if not r["success"])
+    print(f"  {label:66s} small {held(small):8s} large {held(large):8s} small eggs lost to {dict(fails)}")
+
+print("\npose.py, 40 episodes per base (seeds 400000-400039): touched eggs, held by |dy| and by grip target")
+for label, (poses, _) in GROUPS.items():
+    if not all((RESULTS / p).exists() for p in poses):
+        continue
+    rows = episodes(poses)
+    for size, name in ((0, "small"), (1, "large")):
+        touched = [r for r in rows if r["large"] == size and r["touched"]]
+        near = [r for r in touched if abs(r["dy"]) < 0.002]
+        far = [r for r in touched if abs(r["dy"]) >= 0.002]
+        tight = [r for r in touched if r["ctrl"] <= 0.0185]
+        loose = [r for r in touched if r["ctrl"] > 0.0185]
+        print(f"  {label[:40]:40s} {name}: touched {len(touched):3d}  |dy| < 2 mm {held(near):7s} >= 2 mm {held(far):7s}"
+              f"  grip <= 18.5 mm {held(tight):7s} > 18.5 mm {held(loose):7s}")
