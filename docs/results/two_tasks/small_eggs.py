@@ -20,6 +20,8 @@ GROUPS = {  # label -> (pose.py outputs, evaluation folders); the FragileGrasp b
     "three tasks, FragileGrasp's offset statistics (sim_three_norm)": (["three_norm/pose_bases.json"],
                                                                        ["three_norm/evaluations"]),
     "two tasks (sim_two_tasks)": (["two_tasks/pose_bases.json"], ["two_tasks/evaluations"]),
+    # added when sim_three_wide (pre-registered before this script existed) finished
+    "three tasks, twice as wide (sim_three_wide)": (["three_wide/pose_bases.json"], ["three_wide/evaluations"]),
 }
 
 
@@ -53,3 +55,15 @@ for label, (poses, _) in GROUPS.items():
         loose = [r for r in touched if r["ctrl"] > 0.0185]
         print(f"  {label[:40]:40s} {name}: touched {len(touched):3d}  |dy| < 2 mm {held(near):7s} >= 2 mm {held(far):7s}"
               f"  grip <= 18.5 mm {held(tight):7s} > 18.5 mm {held(loose):7s}")
+
+print("\npose.py, touched small eggs, held by grip target and offset together")
+for label, (poses, _) in GROUPS.items():
+    if not all((RESULTS / p).exists() for p in poses):
+        continue
+    small = [r for r in episodes(poses) if r["large"] == 0 and r["touched"]]
+    cells = []
+    for grip, tight in (("<= 18.5 mm", True), ("> 18.5 mm", False)):
+        for off, near in (("< 2 mm", True), (">= 2 mm", False)):
+            rows = [r for r in small if (r["ctrl"] <= 0.0185) == tight and (abs(r["dy"]) < 0.002) == near]
+            cells.append(f"grip {grip}, |dy| {off}: {held(rows):6s}")
+    print(f"  {label[:40]:40s} " + "  ".join(cells))
