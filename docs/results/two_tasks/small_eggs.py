@@ -20,8 +20,10 @@ GROUPS = {  # label -> (pose.py outputs, evaluation folders); the FragileGrasp b
     "three tasks, FragileGrasp's offset statistics (sim_three_norm)": (["three_norm/pose_bases.json"],
                                                                        ["three_norm/evaluations"]),
     "two tasks (sim_two_tasks)": (["two_tasks/pose_bases.json"], ["two_tasks/evaluations"]),
-    # added when sim_three_wide (pre-registered before this script existed) finished
+    # the two wide runs added as they finished (both pre-registered before this script existed)
     "three tasks, twice as wide (sim_three_wide)": (["three_wide/pose_bases.json"], ["three_wide/evaluations"]),
+    "three tasks, twice as wide, pooled statistics (sim_three_wide_pooled)": (["three_wide_pooled/pose_bases.json"],
+                                                                              ["three_wide_pooled/evaluations"]),
 }
 
 
