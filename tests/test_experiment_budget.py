@@ -15,6 +15,7 @@ import pytest
 from moss_plugins.sim.experiment import budget as budget_
 from moss_plugins.sim.experiment.runner import (
     ExperimentError,
+    _budget_config,
     finetune_overrides,
     load_experiment,
     pretrain_overrides,
@@ -169,6 +170,10 @@ def test_expert_overrides_reach_pretraining_and_every_fine_tune_and_bad_ones_are
     # without overrides the runs are what they were (and budget.json files chosen then still match)
     plain = load_experiment("recipes/sim_two_tasks.toml", tmp_path / "plain")
     assert "expert_overrides" not in pretrain_overrides(plain.config, "gr00t_n15", 30)
+    budgeted = load_experiment("recipes/sim_table1.toml", tmp_path / "table1").config
+    assert _budget_config(budgeted)["experts"] == {"gr00t_n15": "sim_gr00t_small", "pi0": "sim_pi0_small"}
+    wide_budget = {**budgeted, "experts": {"gr00t_n15": exp.config["experts"]["gr00t_n15"]}}
+    assert _budget_config(wide_budget)["experts"]["gr00t_n15"]["overrides"]["backbone_kwargs"] == {"hidden": 256}
     for name, replacement, match in (
             ("typo", 'recipe = "sim_gr00t_small"\noverides = {}', r"\[experts.gr00t_n15\]: unknown key\(s\) \['overides'\]"),
             ("phase", 'recipe = "sim_gr00t_small"\noverrides = {seed = 3}', "overrides set seed, which the experiment sets"),

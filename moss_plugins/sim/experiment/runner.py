@@ -332,8 +332,8 @@ def pretrain_overrides(cfg: dict[str, Any], expert: str, steps: int) -> dict[str
 
 def finetune_overrides(cfg: dict[str, Any], v: Variant, seed: int, init: Path, stage1: int, stage2: int) -> dict[str, Any]:
     return {**expert_overrides(cfg, v.expert), "variant": v.variant, "modalities": list(v.modalities), "seed": seed,
-            "stage1.steps": int(stage1),
-            "stage2.steps": int(stage2), "init_from": str(init), **validation_overrides(cfg), **v.overrides}
+            "stage1.steps": int(stage1), "stage2.steps": int(stage2), "init_from": str(init),
+            **validation_overrides(cfg), **v.overrides}
 
 
 def _budget_config(cfg: dict[str, Any]) -> dict[str, Any]:
