@@ -24,6 +24,8 @@ GROUPS = {  # label -> (pose.py outputs, evaluation folders); the FragileGrasp b
     "three tasks, twice as wide (sim_three_wide)": (["three_wide/pose_bases.json"], ["three_wide/evaluations"]),
     "three tasks, twice as wide, pooled statistics (sim_three_wide_pooled)": (["three_wide_pooled/pose_bases.json"],
                                                                               ["three_wide_pooled/evaluations"]),
+    "three tasks, twice as wide, offset and gripper statistics (sim_three_grip)": (["three_grip/pose_bases.json"],
+                                                                                   ["three_grip/evaluations"]),
 }
 
 
