@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import moss_core.io as mio
-from moss_core.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter, StatsIgnoredWarning
+from moss_core.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter, StatsIgnoredWarning, commit_stats
 
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": [3], "names": None},
@@ -187,10 +187,22 @@ def test_stats_ahead_of_info_are_not_trusted(tmp_path):
 
 
 def test_a_committed_stats_json_reads_without_a_warning(tmp_path):
+    """The writer's stats, and hand-set ones committed with commit_stats, are read as written;
+    commit_stats waits its turn behind an open writer."""
     write(tmp_path, [2], seed=0, append=False).close()
     with warnings.catch_warnings():
         warnings.simplefilter("error", StatsIgnoredWarning)
-        LeRobotDataset(tmp_path)
+        stats = LeRobotDataset(tmp_path).stats
+        stats["action"]["mean"] = [1e6, 1e6]
+        commit_stats(tmp_path, stats)
+        assert LeRobotDataset(tmp_path).stats["action"]["mean"] == [1e6, 1e6]
+    writer = write(tmp_path, [1], seed=1)
+    with pytest.raises(DatasetError, match="being written by another process"):
+        commit_stats(tmp_path, stats)
+    writer.close()
+    with pytest.raises(DatasetError, match="info.json"):
+        commit_stats(tmp_path / "nothing", stats)
+    assert not (tmp_path / "nothing").exists()
 
 
 def test_a_full_disk_while_writing_names_the_file_and_keeps_the_dataset(tmp_path, monkeypatch):

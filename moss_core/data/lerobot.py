@@ -544,6 +544,23 @@ def _stats_digest_ok(root: Path, info: Mapping[str, Any]) -> bool:
     return path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == want
 
 
+def commit_stats(root: str | os.PathLike, stats: Mapping[str, Any]) -> Path:
+    """Replace a dataset's meta/stats.json by ``stats`` ({key: {mean, std, min, max, count}}) and
+    commit it, as the writer does: under the writer lock, stats.json first, then info.json with its
+    sha256.  The way to use hand-set statistics (a stats.json edited in place is ignored)."""
+    root = Path(root)
+    _read_info(root)  # not a dataset: refused before the lock file is made
+    lock = WriterLock(root)
+    try:
+        info = _read_info(root)
+        data = _json_bytes(dict(stats))
+        atomic_write_bytes(root / "meta/stats.json", data)
+        atomic_write_bytes(root / "meta/info.json", _json_bytes({**info, STATS_DIGEST: hashlib.sha256(data).hexdigest()}))
+    finally:
+        lock.release()
+    return root / "meta/stats.json"
+
+
 def _committed_stats(root: Path, info: Mapping[str, Any], rows: list[dict[str, Any]],
                      features: Mapping[str, Mapping[str, Any]], appending: bool = False) -> dict[str, dict[str, Any]]:
     """meta/stats.json if info.json committed it, else the committed episodes' stats merged, with
@@ -564,7 +581,8 @@ def _committed_stats(root: Path, info: Mapping[str, Any], rows: list[dict[str, A
     warnings.warn(f"{path} is not the one meta/info.json committed by its sha256: a write stopped "
                   "between the two, or the file was edited. It is ignored and the stats are rebuilt from the "
                   f"committed episodes{'; appending will overwrite it' if appending else ''}. To use an edited "
-                  f"stats.json, write its sha256 into info.json's '{STATS_DIGEST}'.", StatsIgnoredWarning, stacklevel=3)
+                  f"stats.json, commit it with moss_core.data.lerobot.commit_stats (it writes its sha256 into "
+                  f"info.json's '{STATS_DIGEST}').", StatsIgnoredWarning, stacklevel=3)
     return stats
 
 

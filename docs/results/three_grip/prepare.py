@@ -9,7 +9,6 @@ Copies the LeRobot dataset SRC to DST, sets those channels' mean and std in DST/
 SRC's FragileGrasp frames', commits the new stats.json in meta/info.json (its sha256) and checks that
 the dataset reads them.  Frames and every other statistic are unchanged."""
 
-import hashlib
 import json
 import shutil
 import sys
@@ -17,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from moss_core.data.lerobot import STATS_DIGEST, LeRobotDataset
+from moss_core.data.lerobot import LeRobotDataset, commit_stats
 
 CHANNELS = (("observation.environment_state", 8), ("observation.state", 6))
 INSTRUCTION = "pick up the egg gently and place it on the dish"  # FragileGrasp's
@@ -40,11 +39,7 @@ for key, ch in CHANNELS:
     wanted[key, ch] = float(values.std())
     print(f"{key} channel {ch}: mean/std {before[0]:.4f}/{before[1]:.4f} -> {entry['mean'][ch]:.4f}/{entry['std'][ch]:.4f} "
           f"({len(rows)} FragileGrasp frames)")
-stats_path.write_text(json.dumps(stats, indent=2))
-info_path = dst / "meta" / "info.json"
-info = json.loads(info_path.read_text())
-info[STATS_DIGEST] = hashlib.sha256(stats_path.read_bytes()).hexdigest()
-info_path.write_text(json.dumps(info, indent=4))
+commit_stats(dst, stats)
 loaded = LeRobotDataset(dst).stats
 for (key, ch), std in wanted.items():
     if abs(loaded[key]["std"][ch] - std) > 1e-9:

@@ -11,7 +11,6 @@ before either ran.  Its first version wrote stats.json without committing it in 
 dataset ignored it and that run trained with the pooled statistics (docs/simulation.md reports it);
 it now commits the digest and checks that the dataset reads the new statistics."""
 
-import hashlib
 import json
 import shutil
 import sys
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from moss_core.data.lerobot import STATS_DIGEST, LeRobotDataset
+from moss_core.data.lerobot import LeRobotDataset, commit_stats
 
 CHANNEL = 8
 INSTRUCTION = "pick up the egg gently and place it on the dish"  # FragileGrasp's
@@ -38,13 +37,9 @@ stats = json.loads(stats_path.read_text())
 entry = stats["observation.environment_state"]
 before = (entry["mean"][CHANNEL], entry["std"][CHANNEL])
 entry["mean"][CHANNEL], entry["std"][CHANNEL] = float(values.mean()), float(values.std())
-stats_path.write_text(json.dumps(stats, indent=2))
 # info.json commits the stats by digest; a stats.json it did not commit is ignored and rebuilt from the
-# episodes' own (pooled) stats, which is what this script's first version ran into, so commit it too
-info_path = dst / "meta" / "info.json"
-info = json.loads(info_path.read_text())
-info[STATS_DIGEST] = hashlib.sha256(stats_path.read_bytes()).hexdigest()
-info_path.write_text(json.dumps(info, indent=4))
+# episodes' own (pooled) stats, which is what this script's first version ran into
+commit_stats(dst, stats)
 loaded = LeRobotDataset(dst).stats["observation.environment_state"]["std"][CHANNEL]
 if abs(loaded - values.std()) > 1e-9:
     sys.exit(f"{dst}: the dataset still reads channel {CHANNEL}'s std as {loaded}")
