@@ -5,6 +5,10 @@ slot p % N of the permutation perm_e = default_rng([seed, e]).permutation(N).  R
 takes the contiguous slice j in [r * B_global / W, (r + 1) * B_global / W).  No sampler state
 exists, so a resumed run (or a different world size with the same global batch) sees exactly
 the frames an uninterrupted run sees.
+
+Task repeats (a repeat factor per task, as multi-dataset VLA recipes weight their mixtures):
+the rows batches draw from list each frame of task t ``repeats[t]`` times, so an epoch holds
+those frames that many times and every draw stays a pure function of (seed, step).
 """
 
 from __future__ import annotations
@@ -27,6 +31,22 @@ def batch_indices(seed: int, step: int, num_frames: int, global_batch: int, rank
         sel = epochs == e
         out[sel] = perm[slots[sel]]
     return out
+
+
+def repeat_tasks(rows: np.ndarray, task_index: np.ndarray, tasks: list[str],
+                 repeats: dict[str, int]) -> np.ndarray:
+    """rows [N] dataset row indices -> [N'] with each row of task t listed repeats[t] times
+    (a task not named: once), in the order of ``rows``.  ``task_index`` [num_frames] is the
+    dataset's per-frame task, ``tasks`` its task strings by index."""
+    unknown = sorted(set(repeats) - set(tasks))
+    if unknown:
+        raise ValueError(f"task_repeats names {unknown}, which the dataset does not hold; its tasks: {tasks}")
+    if not repeats:
+        return rows
+    factor = np.ones(len(tasks), dtype=np.int64)
+    for task, k in repeats.items():
+        factor[tasks.index(task)] = k
+    return np.repeat(rows, factor[task_index[rows]])
 
 
 def dropout_mask(seed: int, step: int, rank: int, batch: int, modalities: list[str], p: float) -> dict[str, np.ndarray]:

@@ -35,7 +35,7 @@ import torch
 
 from moss_core.data.lerobot import DatasetError, LeRobotDataset
 from moss_core.data.normalize import Normalizer
-from moss_core.data.order import batch_indices, dropout_mask
+from moss_core.data.order import batch_indices, dropout_mask, repeat_tasks
 from moss_core.data.validate import check_keys, check_shapes, check_finite
 from moss_core.data.windows import WindowedDataset
 from moss_core.io import CheckpointError, append_json_line, atomic_write_json, atomic_write_text
@@ -132,6 +132,7 @@ def prepare(recipe: Recipe, data: str | Path) -> Prepared:
                               images=images, vectors=vectors)
     try:
         train_rows, validation_rows = val_.split_episodes(ds, recipe.validation_episodes)
+        train_rows = repeat_tasks(train_rows, ds.task_index, ds.tasks, recipe.task_repeats)  # held-out rows once
     except ValueError as exc:
         raise RecipeError(str(exc)) from None
     return Prepared(recipe, root, ds, windows, normalizer, model, frame_keys, train_rows, validation_rows)
@@ -189,7 +190,7 @@ def step_generator(seed: int, step: int, rank: int, device: torch.device) -> tor
 
 def make_batch(prep: Prepared, step: int, ctx: dist_.DistContext) -> dict[str, Any]:
     r = prep.recipe
-    rows = prep.train_rows  # every frame, or those outside the held-out validation episodes
+    rows = prep.train_rows  # every frame (or those outside the held-out episodes), task_repeats[t] times each
     idx = rows[batch_indices(r.draws, step, len(rows), r.batch_size, ctx.rank, ctx.world)]
     return batch_of_rows(prep, idx, ctx, step)
 

@@ -90,6 +90,7 @@ class Recipe:
     validation_episodes: float = 0.0  # fraction of each task's episodes held out for validation; 0 = none
     validation_every: int = 0  # validation loss on the held-out episodes every K steps (and at stage ends); 0 = off
     validation_frames: int = 256  # held-out frames the validation loss averages over (evenly spaced)
+    task_repeats: dict[str, int] = field(default_factory=dict)  # {dataset task string: k}: its frames drawn k x per epoch
     init_from: str = ""  # a (base) run's checkpoint: load its expert. and backbone. tensors
     weights: str = ""  # a released expert checkpoint (file, shards, folder): as `moss build --weights`
     device: str = "auto"  # "auto" | "cpu" | "cuda"
@@ -172,6 +173,10 @@ class Recipe:
         if self.validation_every and not self.validation_episodes:
             raise RecipeError("validation_every needs held-out episodes: set validation_episodes to a fraction in "
                               "(0, 1), e.g. 0.1")
+        bad = {t: k for t, k in self.task_repeats.items() if isinstance(k, bool) or not isinstance(k, int) or k < 1}
+        if bad:
+            raise RecipeError(f"task_repeats: each value must be an integer >= 1 (how many times an epoch holds that "
+                              f"task's frames), got {bad}")
         if not 0.0 <= self.modality_dropout < 1.0:
             raise RecipeError(f"modality_dropout must be in [0, 1), got {self.modality_dropout}")
         if self.weights and self.init_from:
