@@ -156,7 +156,7 @@ def test_expert_overrides_reach_pretraining_and_every_fine_tune_and_bad_ones_are
     the recipe refuses is an error when the config loads."""
     from moss_core.recipe.schema import load_recipe
 
-    text = open("recipes/sim_two_tasks.toml").read()
+    text = open("recipes/sim_three_norm.toml").read()
     wide = 'recipe = "sim_gr00t_small"\noverrides = {expert_overrides = {cond_dim = 128, vl_heads = 4}, backbone_kwargs = {hidden = 256}}'
     good = tmp_path / "wide.toml"
     good.write_text(text.replace('recipe = "sim_gr00t_small"', wide))
@@ -168,7 +168,7 @@ def test_expert_overrides_reach_pretraining_and_every_fine_tune_and_bad_ones_are
         assert recipe.expert_overrides == {"cond_dim": 128, "vl_heads": 4} and recipe.backbone_kwargs == {"hidden": 256}
     assert load_recipe("sim_gr00t_small", dict(pretrain_overrides(exp.config, "gr00t_n15", 30))).variant == "base"
     # without overrides the runs are what they were (and budget.json files chosen then still match)
-    plain = load_experiment("recipes/sim_two_tasks.toml", tmp_path / "plain")
+    plain = load_experiment("recipes/sim_three_norm.toml", tmp_path / "plain")
     assert "expert_overrides" not in pretrain_overrides(plain.config, "gr00t_n15", 30)
     budgeted = load_experiment("recipes/sim_table1.toml", tmp_path / "table1").config
     assert _budget_config(budgeted)["experts"] == {"gr00t_n15": "sim_gr00t_small", "pi0": "sim_pi0_small"}
@@ -186,7 +186,8 @@ def test_expert_overrides_reach_pretraining_and_every_fine_tune_and_bad_ones_are
 
 
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-SHIPPED_EXPERIMENTS = sorted(p.stem for p in RECIPES.glob("*.toml") if "variants" in tomllib.loads(p.read_text()))
+SHIPPED_EXPERIMENTS = sorted(p.stem for p in RECIPES.glob("*.toml")  # experiments, not training recipes
+                             if {"variants", "extends"} & set(tomllib.loads(p.read_text())))
 
 
 @pytest.mark.parametrize("name", SHIPPED_EXPERIMENTS)

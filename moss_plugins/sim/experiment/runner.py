@@ -23,6 +23,9 @@ that expert; ``overrides = {expert_overrides = {cond_dim = 128, ...}}`` (recipe 
 all of them, pretraining and fine-tunes alike, so the fine-tunes load the pretrained weights into the
 same model.  Keys the experiment sets per phase (variant, modalities, seed, steps, init_from, the
 validation split) are refused there; a variant's own keys still win on its fine-tunes.
+
+Follow-ups: ``extends = "sim_three_norm"`` starts from that config; this file's tables update its
+tables key by key, and lists and values replace its own (``read_config``).
 """
 
 from __future__ import annotations
@@ -95,17 +98,58 @@ class Experiment:
 
 
 # ---------------------------------------------------------------------------------- config
-def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> Experiment:
-    path = Path(path)
-    if not path.is_file():
-        from recipes import path as recipe_path
+def _config_path(name: str | Path, beside: Path | None = None) -> Path:
+    """A config by path (relative to ``beside``, the file that names it, when given) or shipped name."""
+    path = Path(name)
+    if beside is not None and not path.is_absolute() and (beside / path).is_file():
+        return beside / path
+    if path.is_file():
+        return path
+    from recipes import path as recipe_path
 
-        path = recipe_path(path)
-    cfg = tomllib.loads(path.read_text())
-    unknown = set(cfg) - KNOWN_TOP
+    try:
+        return recipe_path(path)
+    except FileNotFoundError as exc:
+        raise ExperimentError(str(exc)) from None
+
+
+def read_config(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The experiment TOML at ``path`` with ``extends = "BASE"`` resolved: BASE's config (a shipped name
+    or a path beside this file, itself resolved the same way), each of whose tables ([collect],
+    [eval], [experts], ...) this file's table of the same name updates key by key (an expert, a
+    key, a list such as ``tasks`` or ``variants`` is replaced whole); ``name`` is this file's own,
+    or its stem."""
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ExperimentError(f"{path}: not valid TOML: {exc}") from None
+    unknown = set(cfg) - KNOWN_TOP - {"extends"}
     if unknown:
-        raise ExperimentError(f"{path}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(KNOWN_TOP))}")
-    cfg = copy.deepcopy(cfg)
+        raise ExperimentError(f"{path}: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(KNOWN_TOP | {'extends'}))}")
+    base_name = cfg.pop("extends", None)
+    if base_name is None:
+        return cfg
+    if not isinstance(base_name, str):
+        raise ExperimentError(f"{path}: extends must be a config's name or path, got {base_name!r}")
+    base_path = _config_path(base_name, path.parent)
+    seen = chain + (path.resolve(),)
+    if base_path.resolve() in seen:
+        raise ExperimentError(f"{path}: extends makes a cycle: {' -> '.join(str(p) for p in seen + (base_path,))}")
+    merged = read_config(base_path, seen)
+    for key, value in cfg.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    merged["name"] = cfg.get("name", path.stem)
+    if "description" not in cfg:  # the base's describes the base
+        merged.pop("description", None)
+    return merged
+
+
+def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> Experiment:
+    path = _config_path(path)
+    cfg = copy.deepcopy(read_config(path))
     keep_variants, quick_seeds = None, None
     if quick:
         for key, value in cfg.get("quick", {}).items():
