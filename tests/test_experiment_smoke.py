@@ -144,3 +144,32 @@ def test_collect_section_names_unknown_keys_and_passes_quiet_at_object_to_every_
     monkeypatch.setattr(collect_module, "collect", lambda task, episodes, out, **kw: seen.append((task, kw)) or {"task": task})
     collect_job(["FragileGrasp", "SoftGrasp"], 2, 5, str(tmp_path / "data"), quiet_at_object=True)
     assert [(t, kw["seed"], kw["quiet_at_object"]) for t, kw in seen] == [("FragileGrasp", 5, True), ("SoftGrasp", 10_005, True)]
+
+
+def test_collect_episodes_per_task_reach_collect_and_a_table_must_name_every_task(tmp_path, monkeypatch):
+    """[collect] episodes = {task = N}: each task collects its own count from its own seeds (task i
+    from seed + 10000 i, whatever the counts); a table that misses or adds a task, or a count that is
+    not a positive integer, is refused when the config loads."""
+    import moss_plugins.sim.collect as collect_module
+    from moss_plugins.sim.experiment.runner import ExperimentError, collect_job, load_experiment
+
+    text = open("recipes/sim_three_norm.toml").read()
+    table = lambda t: text.replace("episodes = 120\nseed = 0", f"episodes = {t}\nseed = 0", 1)  # noqa: E731
+    good = tmp_path / "good.toml"
+    good.write_text(table("{SortByWeight = 120, FragileGrasp = 240, BoardWipe = 120}"))
+    assert load_experiment(good, tmp_path / "out").config["collect"]["episodes"]["FragileGrasp"] == 240
+    for name, value, match in (
+            ("missing", "{SortByWeight = 120, FragileGrasp = 240}", r"must name each of the config's tasks .*: missing BoardWipe$"),
+            ("extra", "{SortByWeight = 1, FragileGrasp = 1, BoardWipe = 1, SoftGrasp = 1}", "not a task of this config: SoftGrasp"),
+            ("zero", "{SortByWeight = 120, FragileGrasp = 0, BoardWipe = 120}", r"integer >= 1.*'FragileGrasp': 0"),
+            ("float", "12.5", r"integer >= 1.*12.5")):
+        bad = tmp_path / f"{name}.toml"
+        bad.write_text(table(value))
+        with pytest.raises(ExperimentError, match=match):
+            load_experiment(bad, tmp_path / f"out_{name}")
+    seen = []
+    monkeypatch.setattr(collect_module, "collect", lambda task, episodes, out, **kw: seen.append((task, episodes, kw["seed"]))
+                        or {"task": task})
+    collect_job(["SortByWeight", "FragileGrasp", "BoardWipe"], {"SortByWeight": 3, "FragileGrasp": 6, "BoardWipe": 2},
+                0, str(tmp_path / "data"))
+    assert seen == [("SortByWeight", 3, 0), ("FragileGrasp", 6, 10_000), ("BoardWipe", 2, 20_000)]

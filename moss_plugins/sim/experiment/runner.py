@@ -164,6 +164,7 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
     unknown = set(cfg.get("collect", {})) - COLLECT_KEYS
     if unknown:
         raise ExperimentError(f"[collect]: unknown key(s) {sorted(unknown)}; known: {', '.join(sorted(COLLECT_KEYS))}")
+    _check_episodes(cfg)
     _check_quiet_at_object(cfg)
     for name, table in cfg.get("experts", {}).items():
         _check_expert(name, table)
@@ -243,6 +244,20 @@ def _worker_init() -> None:
     ROBOSUITE_DEFAULT_LOGGER.setLevel(logging.ERROR)
 
 
+def _check_episodes(cfg: dict[str, Any]) -> None:
+    """[collect] episodes: demonstrations per task, one integer for every task or a table naming each."""
+    episodes, tasks = cfg.get("collect", {}).get("episodes"), list(cfg.get("tasks", []))
+    counts = episodes if isinstance(episodes, dict) else {t: episodes for t in tasks}
+    missing, extra = [t for t in tasks if t not in counts], sorted(set(counts) - set(tasks))
+    if missing or extra:
+        raise ExperimentError(f"[collect] episodes = {{...}} must name each of the config's tasks ({', '.join(tasks)}): "
+                              + "; ".join([f"missing {', '.join(missing)}"] * bool(missing)
+                                          + [f"not a task of this config: {', '.join(extra)}"] * bool(extra)))
+    bad = {t: n for t, n in counts.items() if isinstance(n, bool) or not isinstance(n, int) or n < 1}
+    if bad:
+        raise ExperimentError(f"[collect] episodes must be an integer >= 1, or a table of them by task; got {bad}")
+
+
 def _check_quiet_at_object(cfg: dict[str, Any]) -> None:
     """[collect] quiet_at_object: a bool, and only with tasks whose expert has it (the grasp tasks)."""
     quiet = cfg.get("collect", {}).get("quiet_at_object")
@@ -286,8 +301,11 @@ def expert_overrides(cfg: dict[str, Any], expert: str) -> dict[str, Any]:
     return dict(cfg["experts"][expert].get("overrides", {}))
 
 
-def collect_job(tasks: list[str], episodes: int, seed: int, out: str, quiet_at_object: bool | None = None) -> dict[str, Any]:
+def collect_job(tasks: list[str], episodes: int | dict[str, int], seed: int, out: str,
+                quiet_at_object: bool | None = None) -> dict[str, Any]:
     """All tasks into one dataset (appending task after task); skipped tasks already there.
+    ``episodes``: demonstrations per task (one count, or {task: count}); task i collects from
+    seed + 10000 i, so a task's first N demonstrations do not depend on how many it collects.
     ``quiet_at_object``: collect.collect's, for every task."""
     from moss_plugins.sim.collect import collect
 
@@ -298,7 +316,8 @@ def collect_job(tasks: list[str], episodes: int, seed: int, out: str, quiet_at_o
         if task in done:
             summary[task] = done[task]
             continue
-        result = collect(task, episodes, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists(),
+        count = episodes[task] if isinstance(episodes, dict) else episodes
+        result = collect(task, count, out, seed=seed + 10_000 * i, append=Path(out, "meta", "info.json").exists(),
                          quiet_at_object=quiet_at_object)
         done[task] = summary[task] = result
         atomic_write_text(done_file, json.dumps(done, indent=2, default=str))
@@ -571,7 +590,7 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     collected = Path(str(data) + ".tasks.json")  # written by collect_job after each task
     done = set(json.loads(collected.read_text())) if collected.exists() else set()
     jobs = [] if done >= set(exp.tasks) else [
-        ("dataset", collect_job, (exp.tasks, int(c["episodes"]), int(c.get("seed", 0)), str(data), c.get("quiet_at_object")))]
+        ("dataset", collect_job, (exp.tasks, c["episodes"], int(c.get("seed", 0)), str(data), c.get("quiet_at_object")))]
     phase("collect", lambda: pool.run(jobs, "collect", tick))
 
     if "budget" in cfg:
