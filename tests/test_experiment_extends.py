@@ -19,6 +19,7 @@ RUNS = {  # shipped config -> the copy of it its run kept (written before the co
     "sim_softgrasp_act1": "softgrasp_act1", "sim_softgrasp_init": "softgrasp_init",
     "sim_softgrasp_swap": "softgrasp_swap",
 }
+NOT_RUN_YET = {"sim_three_more"}  # pre-registered; pinned above once its run's copy is committed
 
 
 @pytest.mark.parametrize("name", sorted(RUNS))
@@ -31,7 +32,7 @@ def test_a_shipped_config_that_extends_another_resolves_to_the_config_its_run_us
 
 def test_every_shipped_config_that_extends_is_pinned_to_its_run():
     extending = {p.stem for p in (ROOT / "recipes").glob("*.toml") if "extends" in tomllib.loads(p.read_text())}
-    assert extending == set(RUNS)
+    assert extending == set(RUNS) | NOT_RUN_YET
 
 
 def write(path: Path, text: str) -> Path:
