@@ -173,3 +173,21 @@ def test_collect_episodes_per_task_reach_collect_and_a_table_must_name_every_tas
     collect_job(["SortByWeight", "FragileGrasp", "BoardWipe"], {"SortByWeight": 3, "FragileGrasp": 6, "BoardWipe": 2},
                 0, str(tmp_path / "data"))
     assert seen == [("SortByWeight", 3, 0), ("FragileGrasp", 6, 10_000), ("BoardWipe", 2, 20_000)]
+
+
+def test_until_stops_after_a_phase_and_bad_phases_are_refused(tmp_path, moss_cli):
+    """--until collect stops with the dataset and nothing trained, so its statistics can be set
+    before a re-run without --until trains; a phase that is not one, or budget on a config without
+    [budget], exits 2 and names what to use."""
+    out = tmp_path / "out"
+    out.mkdir()
+    tasks = ["SortByWeight", "FragileGrasp", "BoardWipe"]
+    (out / "data.tasks.json").write_text(json.dumps({t: {"written": 120} for t in tasks}))  # collected already
+    r = moss_cli("experiment", "recipes/sim_three_wide.toml", "--out", str(out), "--until", "collect")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"stopped after collect: {out / 'data'}" in r.stdout.replace("\n", "")
+    assert not (out / "runs").exists()
+    bad = moss_cli("experiment", "recipes/sim_three_wide.toml", "--out", str(tmp_path / "o2"), "--until", "train")
+    assert bad.returncode == 2 and "the phases are collect, budget, pretrain, finetune, evaluate" in bad.stderr
+    bad = moss_cli("experiment", "recipes/sim_three_wide.toml", "--out", str(tmp_path / "o3"), "--until", "budget")
+    assert bad.returncode == 2 and "has no [budget] table" in bad.stderr

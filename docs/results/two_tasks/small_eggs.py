@@ -26,7 +26,15 @@ GROUPS = {  # label -> (pose.py outputs, evaluation folders); the FragileGrasp b
                                                                               ["three_wide_pooled/evaluations"]),
     "three tasks, twice as wide, offset and gripper statistics (sim_three_grip)": (["three_grip/pose_bases.json"],
                                                                                    ["three_grip/evaluations"]),
+    # round 10's runs, both pre-registered (recipes/sim_three_repeat.toml, sim_three_more.toml)
+    "three tasks, wide, FragileGrasp drawn 2x (sim_three_repeat fg2)": (["three_repeat/pose_fg2.json"],
+                                                                        ["three_repeat/evaluations"], "base_fg2"),
+    "three tasks, wide, FragileGrasp drawn 3x (sim_three_repeat fg3)": (["three_repeat/pose_fg3.json"],
+                                                                        ["three_repeat/evaluations"], "base_fg3"),
+    "three tasks, wide, 240 FragileGrasp demonstrations (sim_three_more)": (["three_more/pose_bases.json"],
+                                                                            ["three_more/evaluations"]),
 }
+ROW = "base"  # the evaluated row of a group that names none
 
 
 def episodes(paths):
@@ -38,16 +46,18 @@ def held(rows):
 
 
 print("100 evaluation episodes per base and seed (seeds 400000+), three bases per run: held small / large eggs")
-for label, (_, folders) in GROUPS.items():
-    rows = [e for f in folders for p in sorted((RESULTS / f).glob("base__s*__FragileGrasp.json"))
+for label, (_, folders, *row) in GROUPS.items():
+    rows = [e for f in folders for p in sorted((RESULTS / f).glob(f"{(row or [ROW])[0]}__s*__FragileGrasp.json"))
             for e in json.loads(p.read_text())["per_episode"]]
+    if not rows:
+        continue  # a run not committed yet
     small = [r for r in rows if not r["hidden"]["large"]]
     large = [r for r in rows if r["hidden"]["large"]]
     fails = Counter(r["failure"] for r in small if not r["success"])
     print(f"  {label:66s} small {held(small):8s} large {held(large):8s} small eggs lost to {dict(fails)}")
 
 print("\npose.py, 40 episodes per base (seeds 400000-400039): touched eggs, held by |dy| and by grip target")
-for label, (poses, _) in GROUPS.items():
+for label, (poses, *_) in GROUPS.items():
     if not all((RESULTS / p).exists() for p in poses):
         continue
     rows = episodes(poses)
@@ -61,7 +71,7 @@ for label, (poses, _) in GROUPS.items():
               f"  grip <= 18.5 mm {held(tight):7s} > 18.5 mm {held(loose):7s}")
 
 print("\npose.py, touched small eggs, held by grip target and offset together")
-for label, (poses, _) in GROUPS.items():
+for label, (poses, *_) in GROUPS.items():
     if not all((RESULTS / p).exists() for p in poses):
         continue
     small = [r for r in episodes(poses) if r["large"] == 0 and r["touched"]]

@@ -23,6 +23,8 @@ def experiment(
     out: Path = typer.Option(Path("runs/sim_table1"), "--out", "-o", help="everything goes here; re-run to resume"),
     quick: bool = typer.Option(False, "--quick", help="the [quick] settings: a < 30 min smoke of every phase"),
     workers: int = typer.Option(0, "--workers", help="parallel jobs (0: the config's)"),
+    until: str = typer.Option("", "--until", help="stop after this phase: collect, budget, pretrain, finetune or "
+                                                  "evaluate; a re-run without it goes on from there"),
 ) -> None:
     """Collect -> pretrain the base policy -> fine-tune every variant -> evaluate -> tables and plots."""
     from moss_plugins.sim.experiment.runner import ExperimentError, load_experiment, run_experiment
@@ -30,11 +32,11 @@ def experiment(
     with handled(ExperimentError):
         require_extra("sim", "moss experiment")
         require_extra("viz", "moss experiment")
-        exp = load_experiment(config, out, quick=quick)
+        exp = load_experiment(config, out, quick=quick, until=until)
         if workers:
             exp.config["workers"] = workers
         report = run_experiment(exp)
-    typer.echo(f"report: {report}")
+    typer.echo(f"stopped after {until}: {report}" if until else f"report: {report}")
 
 
 def results(

@@ -9,6 +9,7 @@
 
 Every job writes its output atomically and is skipped when the output exists, so re-running
 the same command resumes: a half-finished training run continues from its last checkpoint.
+``--until PHASE`` stops after that phase; the same command without it goes on from there.
 Jobs run in ``workers`` processes (one torch thread each), started once and kept across
 the phases (``JobPool``).
 
@@ -61,6 +62,7 @@ PHASE_KEYS = {"variant", "modalities", "seed", "stage1.steps", "stage2.steps", "
 BUDGET_KEYS = {"pilots", "validation_episodes", "validation_every", "validation_frames", "window", "min_improvement",
                "pretrain_max_steps", "stage1_max_steps", "stage2_max_steps"}
 EXPLICIT_STEPS = (("pretrain", "steps"), ("finetune", "stage1_steps"), ("finetune", "stage2_steps"))
+PHASES = ("collect", "budget", "pretrain", "finetune", "evaluate")  # --until stops after one (the report is last)
 
 
 class ExperimentError(ValueError):
@@ -87,6 +89,7 @@ class Experiment:
     out: Path
     variants: list[Variant]
     pilots: list[Variant] = field(default_factory=list)  # [budget] pilots (also when --quick leaves them out)
+    until: str = ""  # stop after this phase (PHASES); "" runs them all and the report
 
     @property
     def tasks(self) -> list[str]:
@@ -147,9 +150,13 @@ def read_config(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     return merged
 
 
-def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> Experiment:
+def load_experiment(path: str | Path, out: str | Path, quick: bool = False, until: str = "") -> Experiment:
     path = _config_path(path)
     cfg = copy.deepcopy(read_config(path))
+    if until and until not in PHASES:
+        raise ExperimentError(f"--until {until}: not a phase; the phases are {', '.join(PHASES)}")
+    if until == "budget" and "budget" not in cfg:
+        raise ExperimentError(f"--until budget: {path} has no [budget] table (its steps are fixed explicitly)")
     keep_variants, quick_seeds = None, None
     if quick:
         for key, value in cfg.get("quick", {}).items():
@@ -201,7 +208,7 @@ def load_experiment(path: str | Path, out: str | Path, quick: bool = False) -> E
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "experiment.toml", path.read_text())  # the run's config, kept beside its results
     atomic_write_text(out / "experiment.resolved.json", json.dumps({"quick": quick, "config": cfg}, indent=2, default=str))
-    return Experiment(cfg, out, variants, pilots)
+    return Experiment(cfg, out, variants, pilots, until)
 
 
 def _check_budget(cfg: dict[str, Any], path: Path, all_names: list[str]) -> None:
@@ -592,10 +599,14 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     jobs = [] if done >= set(exp.tasks) else [
         ("dataset", collect_job, (exp.tasks, c["episodes"], int(c.get("seed", 0)), str(data), c.get("quiet_at_object")))]
     phase("collect", lambda: pool.run(jobs, "collect", tick))
+    if exp.until == "collect":  # e.g. to set a dataset's statistics before training (docs/simulation.md)
+        return data
 
     if "budget" in cfg:
         console.rule("budget: pilot runs, steps from validation loss")
         phase("budget", lambda: run_budget(exp, data, pool, tick))
+        if exp.until == "budget":
+            return out / "budget.json"
     steps = training_steps(exp)  # refuses without budget.json when the budget phase sets the steps
 
     experts = sorted({v.expert for v in exp.variants})
@@ -604,6 +615,8 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
         [(f"pretrain_{e}", train_job, (cfg["experts"][e]["recipe"], str(data), str(out / "runs" / f"pretrain_{e}"),
           pretrain_overrides(cfg, e, steps[e]["pretrain"])))
          for e in experts], "pretrain", tick))
+    if exp.until == "pretrain":
+        return out / "runs"
 
     jobs = []
     for v in exp.variants:
@@ -614,6 +627,8 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
                          (cfg["experts"][v.expert]["recipe"], str(data), str(out / "runs" / v.run_name(seed)), overrides)))
     console.rule(f"fine-tune {len(jobs)} runs")
     phase("finetune", lambda: pool.run(jobs, "fine-tune", tick))
+    if exp.until == "finetune":
+        return out / "runs"
 
     ev = cfg["eval"]
     results_dir = out / "results"
@@ -642,6 +657,8 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
                                   int(ev.get("n_action_steps", 8)), "", str(rrd) + ".json", str(rrd))))
     console.rule(f"evaluate {len(jobs)} jobs")
     phase("evaluate", lambda: pool.run(jobs, "evaluate", tick))
+    if exp.until == "evaluate":
+        return results_dir
 
     console.rule("report")
     from moss_plugins.sim.experiment.report import write_experiment_report
