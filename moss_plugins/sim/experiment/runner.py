@@ -599,7 +599,7 @@ def _run_phases(exp: Experiment, pool: JobPool) -> Path:
     jobs = [] if done >= set(exp.tasks) else [
         ("dataset", collect_job, (exp.tasks, c["episodes"], int(c.get("seed", 0)), str(data), c.get("quiet_at_object")))]
     phase("collect", lambda: pool.run(jobs, "collect", tick))
-    if exp.until == "collect":  # e.g. to set a dataset's statistics before training (docs/simulation.md)
+    if exp.until == "collect":  # e.g. to set the dataset's statistics before training (docs/results.md)
         return data
 
     if "budget" in cfg:
