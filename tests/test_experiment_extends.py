@@ -17,16 +17,19 @@ RUNS = {  # shipped config -> the copy of it its run kept (written before the co
     "sim_three_wide_pooled": "three_wide_pooled", "sim_three_grip": "three_grip",
     "sim_fragile_quiet": "fragile_quiet", "sim_softgrasp_long": "softgrasp_long",
     "sim_softgrasp_act1": "softgrasp_act1", "sim_softgrasp_init": "softgrasp_init",
-    "sim_softgrasp_swap": "softgrasp_swap",
+    "sim_softgrasp_swap": "softgrasp_swap", "sim_three_more": "three_more",
 }
-NOT_RUN_YET = {"sim_three_more"}  # pre-registered; pinned above once its run's copy is committed
+NOT_RUN_YET: set[str] = set()  # a pre-registered config, until its run's copy is committed and pinned above
 
 
 @pytest.mark.parametrize("name", sorted(RUNS))
 def test_a_shipped_config_that_extends_another_resolves_to_the_config_its_run_used(name):
     path = ROOT / "recipes" / f"{name}.toml"
     assert "extends" in tomllib.loads(path.read_text())
-    ran = tomllib.loads((ROOT / "docs" / "results" / RUNS[name] / "experiment.toml").read_text())
+    run = ROOT / "docs" / "results" / RUNS[name]
+    ran = tomllib.loads((run / "experiment.toml").read_text())
+    if "extends" in ran:  # a run that extended already: the config it resolved to then
+        ran = json.loads((run / "experiment.resolved.json").read_text())["config"]
     assert read_config(path) == ran
 
 
