@@ -475,15 +475,12 @@ class LeRobotWriter:
             _atomic_write_table(self.root / "meta/tasks.parquet",
                                 pa.table({"task_index": pa.array([i for _, i in tasks], pa.int64()),
                                           "task": pa.array([t for t, _ in tasks], pa.string())}))
-            stats = _json_bytes({k: s.to_json() for k, s in self._stats.items()})
-            atomic_write_bytes(self.root / "meta/stats.json", stats)
             info = dict(self.info)
             info["total_episodes"] = self.num_episodes
             info["total_frames"] = self._frame_base + self._n_written
             info["total_tasks"] = len(self._tasks)
             info["splits"] = {"train": f"0:{self.num_episodes}"}
-            info[STATS_DIGEST] = hashlib.sha256(stats).hexdigest()
-            atomic_write_bytes(self.root / "meta/info.json", _json_bytes(info))  # the commit
+            _write_stats_then_info(self.root, {k: s.to_json() for k, s in self._stats.items()}, info)
             return self.root
         finally:
             self._drop_data_temp()
@@ -544,6 +541,14 @@ def _stats_digest_ok(root: Path, info: Mapping[str, Any]) -> bool:
     return path.exists() and hashlib.sha256(path.read_bytes()).hexdigest() == want
 
 
+def _write_stats_then_info(root: Path, stats: Mapping[str, Any], info: Mapping[str, Any]) -> None:
+    """meta/stats.json, then meta/info.json committing it by its sha256: the one rename that makes
+    both visible.  A kill between the two leaves a stats.json that info.json does not commit."""
+    data = _json_bytes(dict(stats))
+    atomic_write_bytes(root / "meta/stats.json", data)
+    atomic_write_bytes(root / "meta/info.json", _json_bytes({**info, STATS_DIGEST: hashlib.sha256(data).hexdigest()}))
+
+
 def commit_stats(root: str | os.PathLike, stats: Mapping[str, Any]) -> Path:
     """Replace a dataset's meta/stats.json by ``stats`` ({key: {mean, std, min, max, count}}) and
     commit it, as the writer does: under the writer lock, stats.json first, then info.json with its
@@ -552,10 +557,7 @@ def commit_stats(root: str | os.PathLike, stats: Mapping[str, Any]) -> Path:
     _read_info(root)  # not a dataset: refused before the lock file is made
     lock = WriterLock(root)
     try:
-        info = _read_info(root)
-        data = _json_bytes(dict(stats))
-        atomic_write_bytes(root / "meta/stats.json", data)
-        atomic_write_bytes(root / "meta/info.json", _json_bytes({**info, STATS_DIGEST: hashlib.sha256(data).hexdigest()}))
+        _write_stats_then_info(root, stats, _read_info(root))
     finally:
         lock.release()
     return root / "meta/stats.json"

@@ -46,8 +46,9 @@ def held(rows):
 
 
 print("100 evaluation episodes per base and seed (seeds 400000+), three bases per run: held small / large eggs")
-for label, (_, folders, *row) in GROUPS.items():
-    rows = [e for f in folders for p in sorted((RESULTS / f).glob(f"{(row or [ROW])[0]}__s*__FragileGrasp.json"))
+for label, (_, folders, *named) in GROUPS.items():
+    row = named[0] if named else ROW
+    rows = [e for f in folders for p in sorted((RESULTS / f).glob(f"{row}__s*__FragileGrasp.json"))
             for e in json.loads(p.read_text())["per_episode"]]
     if not rows:
         continue  # a run not committed yet
